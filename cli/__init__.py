@@ -1,0 +1,1 @@
+"""Thin typer command line for snare-feat: parses options and calls library functions."""

@@ -1,0 +1,27 @@
+"""Errors a user can act on: each names the file (or store) and what is wrong."""
+
+from __future__ import annotations
+
+
+class SnareFeatError(Exception):
+    """Base class: the CLI prints these as one clear message and exits 1, without a traceback."""
+
+
+class BadInputError(SnareFeatError):
+    """An input file (image, annotation file, config) is missing or malformed."""
+
+
+class StoreError(SnareFeatError):
+    """The feature store is locked, inconsistent, or does not hold what was asked for."""
+
+
+class MissingFeaturesError(StoreError, LookupError):
+    """Objects or annotations asked for are not (completely) in the store."""
+
+    def __init__(self, kind: str, missing: list[str], hint: str = "") -> None:
+        self.kind = kind
+        self.missing = list(missing)
+        shown = ", ".join(repr(m) for m in self.missing[:5])
+        more = f" and {len(self.missing) - 5} more" if len(self.missing) > 5 else ""
+        message = f"{len(self.missing)} {kind}(s) not in the feature store: {shown}{more}."
+        super().__init__(f"{message} {hint}".strip())
