@@ -1,0 +1,38 @@
+"""MATCH, the SNARE baseline: score each object's max-pooled view embedding with the sentence."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from magic_model.models.layers import ScoreHead, max_over_views
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """MATCH hyper-parameters (REFERENCE.md section 4): `[img; lang] -> 512 -> 256 -> 1`."""
+
+    image_dim: int = 512
+    embed_dim: int = 512
+    hidden: tuple[int, ...] = field(default=(512, 256))
+    dropout: float = 0.1
+
+
+class Match(nn.Module):
+    """Objects are scored independently: no context between objects or views."""
+
+    def __init__(self, config: MatchConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.head = ScoreHead(config.image_dim + config.embed_dim, config.hidden, config.dropout)
+
+    def forward(
+        self, images: torch.Tensor, tokens: torch.Tensor, token_pad: torch.Tensor, pooled: torch.Tensor
+    ) -> torch.Tensor:
+        """Images `(B, M, K, Di)` and pooled sentence `(B, E)` -> logits `(B, M)`; tokens unused."""
+        img = F.normalize(max_over_views(images), dim=-1)
+        lang = F.normalize(pooled, dim=-1).unsqueeze(1).expand(-1, img.shape[1], -1)
+        return self.head(torch.cat([img, lang], dim=-1))
