@@ -1,0 +1,284 @@
+"""Render meshes into ShapeNetSem-style screenshots: ``<out>/<id>/<id>-<k>.png`` for k = 0..13.
+
+Views 0..5 look along the axes (top, bottom, front, back, left, right); views 6..13 circle the object
+at 45-degree azimuth steps and a fixed elevation, the 8 views SNARE and MAGiC use. Meshes are Y-up
+(the OBJ / glTF convention); each is centred and scaled so the longest side of its bounding box is 1.
+
+``render_one`` is a pure per-object function (picklable arguments, one offscreen renderer cached per
+process and size), so a later issue can map it over a cluster; ``render_meshes`` is the serial loop.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import trimesh
+
+N_VIEWS = 14
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")  # preference order for one id
+ELEVATION_DEG = 25.0
+YFOV = np.pi / 4.5  # 40 degrees
+DISTANCE = float(np.sqrt(3) / 2 / np.sin(YFOV / 2))  # the unit box's bounding sphere fills the frame
+FAILURES_FILE = "render_failures.json"
+PNG_TAIL = b"IEND\xaeB`\x82"
+
+_RENDERERS: dict[int, Any] = {}
+
+
+class MeshLoadError(RuntimeError):
+    """A mesh file that trimesh cannot turn into renderable triangles."""
+
+
+@dataclass
+class RenderResult:
+    """What ``render_one`` did with one object (picklable, so cluster workers can return it)."""
+
+    object_id: str
+    path: str
+    status: str  # "rendered", "skipped" or "failed"
+    error: str = ""
+
+
+@dataclass
+class RenderReport:
+    """Ids rendered, skipped as already complete, and failures as ``{"id", "path", "error"}`` records."""
+
+    rendered: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: list[dict[str, str]] = field(default_factory=list)
+
+    def add(self, result: RenderResult) -> None:
+        """File one object's result under its status."""
+        if result.status == "failed":
+            self.failed.append({"id": result.object_id, "path": result.path, "error": result.error})
+        else:
+            getattr(self, result.status).append(result.object_id)
+
+
+def gpu_visible() -> bool:
+    """True when an NVIDIA device node is present and not hidden by CUDA_VISIBLE_DEVICES."""
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
+        return False
+    return bool(glob.glob("/dev/nvidia[0-9]*"))
+
+
+def configure_backend(backend: str = "auto") -> str:
+    """Choose the headless GL platform; must run before anything imports OpenGL, so call it first.
+
+    ``auto`` keeps a PYOPENGL_PLATFORM the user already set, else picks egl when a GPU is visible and
+    osmesa otherwise. Returns the platform in use.
+    """
+    if backend not in ("auto", "osmesa", "egl"):
+        raise ValueError(f"backend must be auto, osmesa or egl, not {backend!r}")
+    current = os.environ.get("PYOPENGL_PLATFORM")
+    if backend == "auto":
+        backend = current or ("egl" if gpu_visible() else "osmesa")
+    if "OpenGL" in sys.modules and current != backend:
+        raise RuntimeError(
+            f"OpenGL was already imported with PYOPENGL_PLATFORM={current!r}; cannot switch to {backend!r}"
+            " in this process (call configure_backend before importing pyrender)"
+        )
+    os.environ["PYOPENGL_PLATFORM"] = backend
+    return backend
+
+
+def iter_meshes(root: Path) -> Iterator[tuple[str, Path]]:
+    """Yield ``(object_id, path)`` for one mesh file or a ShapeNetSem-style folder ``<root>/<id>.<ext>``.
+
+    The id is the file stem. If one id has several formats (``a.obj`` and ``a.glb``), the first in
+    MESH_SUFFIXES wins, so companion files never render twice. Sorted by id for reproducible runs.
+    """
+    root = Path(root)
+    if root.is_file():
+        yield root.stem, root
+        return
+    if not root.is_dir():
+        raise FileNotFoundError(f"no mesh file or folder at {root}")
+    best: dict[str, Path] = {}
+    for path in root.iterdir():
+        suffix = path.suffix.lower()
+        if path.is_file() and suffix in MESH_SUFFIXES:
+            old = best.get(path.stem)
+            if old is None or MESH_SUFFIXES.index(suffix) < MESH_SUFFIXES.index(old.suffix.lower()):
+                best[path.stem] = path
+    yield from sorted(best.items())
+
+
+def load_mesh(path: Path) -> list[trimesh.Trimesh]:
+    """Load a mesh file as triangle meshes with scene transforms applied, or raise MeshLoadError."""
+    import trimesh
+
+    try:
+        scene = trimesh.load(str(path), force="scene")
+        meshes = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    except Exception as exc:  # trimesh raises many types (ValueError, KeyError, struct.error, ...)
+        raise MeshLoadError(f"{path}: {type(exc).__name__}: {exc}") from exc
+    if not meshes:
+        raise MeshLoadError(f"{path}: no triangles in the file")
+    return meshes
+
+
+def normalise(meshes: list[trimesh.Trimesh]) -> list[trimesh.Trimesh]:
+    """Centre the meshes' joint bounding box at the origin and scale its longest side to 1."""
+    lo = np.min([m.bounds[0] for m in meshes], axis=0)
+    hi = np.max([m.bounds[1] for m in meshes], axis=0)
+    extent = float(np.max(hi - lo))
+    if not np.isfinite(extent) or extent <= 0:
+        raise MeshLoadError("the mesh has a degenerate bounding box")
+    out = []
+    for m in meshes:
+        m = m.copy()
+        m.apply_translation(-(lo + hi) / 2)
+        m.apply_scale(1.0 / extent)
+        out.append(m)
+    return out
+
+
+def look_at(eye: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose for a camera at ``eye`` looking at the origin (pyrender cameras look down -Z)."""
+    z = eye / np.linalg.norm(eye)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def camera_poses() -> list[np.ndarray]:
+    """The 14 camera poses: 6 axis views, then 8 at 45-degree azimuth steps (azimuth 0 = front, +Z)."""
+    y, z = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    axis_views = [  # (direction from the object to the camera, image up)
+        (y, -z), (-y, z), (z, y), (-z, y), (-np.array([1.0, 0, 0]), y), (np.array([1.0, 0, 0]), y),
+    ]
+    poses = [look_at(DISTANCE * d, up) for d, up in axis_views]
+    el = np.radians(ELEVATION_DEG)
+    for k in range(8):
+        az = np.radians(45.0 * k)
+        d = np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+        poses.append(look_at(DISTANCE * d, y))
+    return poses
+
+
+def get_renderer(size: int) -> Any:
+    """One offscreen renderer per process and size: creating a GL context costs far more than a view."""
+    if size not in _RENDERERS:
+        configure_backend("auto")
+        import pyrender
+
+        _RENDERERS[size] = pyrender.OffscreenRenderer(size, size)
+    return _RENDERERS[size]
+
+
+def render_views(
+    mesh: trimesh.Trimesh | list[trimesh.Trimesh] | Path | str, size: int = 224
+) -> list[np.ndarray]:
+    """The 14 views of a mesh (or mesh file) as ``size x size x 3`` uint8 RGB arrays, white background.
+
+    Lighting: a headlight at the camera, a fixed key light from above-front-right and ambient light,
+    with flat shading, so faces at different angles (and so parts) get different brightness.
+    """
+    renderer = get_renderer(size)
+    import pyrender
+
+    if isinstance(mesh, (str, Path)):
+        meshes = load_mesh(Path(mesh))
+    else:
+        meshes = mesh if isinstance(mesh, list) else [mesh]
+    scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[0.3, 0.3, 0.3])
+    scene.add(pyrender.Mesh.from_trimesh(normalise(meshes), smooth=False))
+    key = look_at(np.array([1.0, 2.0, 1.5]), np.array([0.0, 1.0, 0.0]))
+    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.0), pose=key)
+    camera = scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=1.0, znear=0.05, zfar=10.0))
+    headlight = scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.2))
+    flags = pyrender.RenderFlags.SKIP_CULL_FACES  # ShapeNet meshes often have inconsistent winding
+    views = []
+    for pose in camera_poses():
+        scene.set_pose(camera, pose)
+        scene.set_pose(headlight, pose)
+        color, _ = renderer.render(scene, flags=flags)
+        views.append(np.ascontiguousarray(color[..., :3]))
+    return views
+
+
+def view_paths(out: Path, object_id: str) -> list[Path]:
+    """The 14 screenshot paths of one object in the ShapeNetSem layout."""
+    return [Path(out) / object_id / f"{object_id}-{k}.png" for k in range(N_VIEWS)]
+
+
+def is_complete(out: Path, object_id: str) -> bool:
+    """True when all 14 PNGs exist and each ends with the IEND chunk (no truncated file)."""
+    for path in view_paths(out, object_id):
+        try:
+            with open(path, "rb") as f:
+                f.seek(-len(PNG_TAIL), os.SEEK_END)
+                if f.read() != PNG_TAIL:
+                    return False
+        except OSError:
+            return False
+    return True
+
+
+def write_png(image: np.ndarray, path: Path) -> None:
+    """Write atomically: a temp name then os.replace, so a kill never leaves a truncated PNG."""
+    from PIL import Image
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    Image.fromarray(image).save(tmp, format="PNG")
+    os.replace(tmp, path)
+
+
+def render_one(
+    mesh_path: Path, out: Path, size: int = 224, force: bool = False, object_id: str | None = None
+) -> RenderResult:
+    """Render one mesh file to ``<out>/<id>/<id>-<k>.png`` unless complete; never raises on a bad mesh."""
+    mesh_path, out = Path(mesh_path), Path(out)
+    object_id = object_id or mesh_path.stem
+    if not force and is_complete(out, object_id):
+        return RenderResult(object_id, str(mesh_path), "skipped")
+    try:
+        views = render_views(load_mesh(mesh_path), size)
+    except MeshLoadError as exc:
+        return RenderResult(object_id, str(mesh_path), "failed", str(exc))
+    (out / object_id).mkdir(parents=True, exist_ok=True)
+    for image, path in zip(views, view_paths(out, object_id), strict=True):
+        write_png(image, path)
+    return RenderResult(object_id, str(mesh_path), "rendered")
+
+
+def render_meshes(
+    meshes: Path,
+    out: Path,
+    size: int = 224,
+    backend: str = "auto",
+    force: bool = False,
+    progress: bool = True,
+) -> RenderReport:
+    """Render every mesh under ``meshes`` (a file or folder) into ``out``, failures to render_failures.json.
+
+    A bad file is reported with its path and reason while the others render. The failures file is
+    rewritten on every run, so it always lists the last run's failures (an empty list when none).
+    """
+    configure_backend(backend)
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = RenderReport()
+    items = list(iter_meshes(Path(meshes)))
+    for object_id, path in tqdm(items, desc="render", unit="obj", disable=not progress):
+        report.add(render_one(path, out, size=size, force=force, object_id=object_id))
+    tmp = out / f".{FAILURES_FILE}.tmp"
+    tmp.write_text(json.dumps(report.failed, indent=1) + "\n")
+    os.replace(tmp, out / FAILURES_FILE)
+    return report
