@@ -1,0 +1,280 @@
+"""Extraction: plan units -> decode views -> encode -> write units, resumable at unit granularity.
+
+Reader (`ObjectViews`, decoded in spawned DataLoader workers), mapper (`Encoder`), writer
+(`EncoderGroup.write_*`), and a runner that drives them; the same per-unit functions run on dask
+workers (see `snare_features.distributed`)."""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from snare_features.encoders import Encoder, EncoderSpec, TextFeatures, load_encoder
+from snare_features.errors import BadInputError
+from snare_features.sources import (
+    ViewSource,
+    annotation_objects,
+    annotation_texts,
+    load_annotations,
+    load_rgb,
+)
+from snare_features.store import DEFAULT_STORE, EncoderGroup, FeatureStore, UnitPlan, unit_rows_for
+
+TEXT_BATCH = 256
+
+
+@dataclass
+class ExtractConfig:
+    """Everything one `snare-feat extract` run needs."""
+
+    source: ViewSource | None = None
+    annotations: list[Path] = field(default_factory=list)
+    encoder: EncoderSpec = field(default_factory=EncoderSpec)
+    store: str = DEFAULT_STORE
+    dtype: str = "float16"
+    batch_size: int = 64  # images per forward pass
+    workers: int = max(1, min(8, (os.cpu_count() or 2) - 1))
+    skip_bad: bool = False
+    force: bool = False
+    unit_rows: dict[str, int] | None = None  # override chunk/unit lengths (tests, tuning)
+    progress: bool = True
+
+
+@dataclass
+class ExtractSummary:
+    encoder_key: str
+    store: str
+    objects_encoded: int = 0
+    objects_skipped: int = 0
+    objects_bad: int = 0
+    texts_encoded: int = 0
+    texts_skipped: int = 0
+    texts_truncated: int = 0
+    images: int = 0
+    seconds: float = 0.0
+    bad: dict[str, str] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["images_per_s"] = round(self.images / self.seconds, 2) if self.seconds else 0.0
+        return out
+
+
+# -- reader ------------------------------------------------------------------------------------
+def decode_object(source: ViewSource, object_id: str, preprocess: Any) -> torch.Tensor:
+    """All chosen views of one object, through the encoder's own preprocess: (views, 3, H, W)."""
+    return torch.stack([preprocess(load_rgb(path)) for path in source.view_paths(object_id)])
+
+
+class ObjectViews(torch.utils.data.Dataset):
+    """Decodes one object per item; a bad object yields its error message instead of a tensor."""
+
+    def __init__(self, source: ViewSource, object_ids: Sequence[str], preprocess: Any) -> None:
+        self.source, self.object_ids, self.preprocess = source, list(object_ids), preprocess
+
+    def __len__(self) -> int:
+        return len(self.object_ids)
+
+    def __getitem__(self, i: int) -> tuple[int, torch.Tensor | None, str | None]:
+        try:
+            return i, decode_object(self.source, self.object_ids[i], self.preprocess), None
+        except BadInputError as err:
+            return i, None, str(err)
+
+
+def _one_thread(_: int) -> None:
+    torch.set_num_threads(1)  # decoding workers must not fight the encoder for cores
+
+
+def iter_decoded(source: ViewSource, object_ids: Sequence[str], preprocess: Any, workers: int,
+                 pin: bool = False) -> Iterator[tuple[int, torch.Tensor | None, str | None]]:
+    """Decoded objects in order; with workers > 0 decoding runs in spawned processes beside the encoder."""
+    dataset = ObjectViews(source, object_ids, preprocess)
+    if workers <= 0:
+        yield from (dataset[i] for i in range(len(dataset)))
+        return
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=None, num_workers=min(workers, len(dataset)) or 1, multiprocessing_context="spawn",
+        worker_init_fn=_one_thread, prefetch_factor=8, pin_memory=pin)
+    yield from loader
+
+
+# -- mapper + writer ----------------------------------------------------------------------------
+class _UnitBuffer:
+    """Collects one unit's rows as they are encoded; written once all are in."""
+
+    def __init__(self, plan: UnitPlan, n_views: int, dim: int) -> None:
+        self.plan = plan
+        self.image = np.full((len(plan.ids), n_views, dim), np.nan, dtype=np.float32)
+        self.left = len(plan.ids)
+        self.bad: dict[int, str] = {}
+
+
+def encode_object_units(encoder: Encoder, group: EncoderGroup, source: ViewSource, plans: Sequence[UnitPlan],
+                        batch_size: int, workers: int, skip_bad: bool, bar: tqdm | None = None) -> dict[str, str]:
+    """Encode and write whole object units; returns the bad objects (id -> reason) when skipping."""
+    buffers = [_UnitBuffer(p, group.n_views, group.image_dim) for p in plans]
+    items = [(b, offset) for b in buffers for offset in range(len(b.plan.ids))]
+    pending: list[tuple[_UnitBuffer, int, torch.Tensor]] = []
+    bad: dict[str, str] = {}
+
+    def done(buf: _UnitBuffer) -> None:
+        buf.left -= 1
+        if buf.left == 0:
+            group.write_objects(buf.plan, buf.image, buf.bad)
+
+    def flush() -> None:
+        if not pending:
+            return
+        feats = encoder.encode_images(torch.cat([t for _, _, t in pending]))
+        feats = feats.reshape(len(pending), group.n_views, -1)
+        for (buf, offset, _), row in zip(pending, feats, strict=True):
+            buf.image[offset] = row
+            done(buf)
+        if bar is not None:
+            bar.update(len(pending) * group.n_views)
+        pending.clear()
+
+    ids = [b.plan.ids[o] for b, o in items]
+    pin = encoder.device.type == "cuda"
+    for i, views, error in iter_decoded(source, ids, encoder.preprocess, workers, pin):
+        buf, offset = items[i]
+        if error is not None:
+            if not skip_bad:
+                raise BadInputError(error)
+            buf.bad[offset] = bad[ids[i]] = error
+            done(buf)
+            continue
+        pending.append((buf, offset, views))
+        if len(pending) * group.n_views >= batch_size:
+            flush()
+    flush()
+    return bad
+
+
+def encode_text_units(encoder: Encoder, group: EncoderGroup, plans: Sequence[UnitPlan],
+                      bar: tqdm | None = None) -> int:
+    """Encode and write whole text units, batching several units per forward; returns #truncated."""
+    truncated = 0
+    batch: list[UnitPlan] = []
+
+    def flush() -> None:
+        nonlocal truncated
+        feats = encoder.encode_texts([t for p in batch for t in p.ids])
+        truncated += feats.n_truncated
+        start = 0
+        for p in batch:
+            stop = start + len(p.ids)
+            group.write_texts(p, TextFeatures(feats.tokens[start:stop], feats.lengths[start:stop],
+                                              feats.token_ids[start:stop], feats.pooled[start:stop]))
+            start = stop
+        if bar is not None:
+            bar.update(start)
+        batch.clear()
+
+    for plan in plans:
+        batch.append(plan)
+        if sum(len(p.ids) for p in batch) >= TEXT_BATCH:
+            flush()
+    if batch:
+        flush()
+    return truncated
+
+
+# -- runner ---------------------------------------------------------------------------------------
+def group_attrs(encoder: Encoder, views: tuple[int, ...], dtype: str) -> dict[str, Any]:
+    """Human-readable metadata kept beside the features."""
+    versions = {p: _version(p) for p in ("snare-feat", "open_clip_torch", "torch", "zarr", "numpy")}
+    return {
+        "model": encoder.spec.model,
+        "model_name": encoder.model_name,
+        "pretrained": encoder.spec.pretrained,
+        "precision": encoder.spec.precision,
+        "identity": encoder.identity(views, dtype),
+        "weights_hash": encoder.weights_hash,
+        "views": list(views),
+        "n_views": len(views),
+        "image_dim": encoder.image_dim,
+        "text_width": encoder.text_width,
+        "embed_dim": encoder.image_dim,
+        "max_tokens": encoder.context_length,
+        "dtype": dtype,
+        "versions": versions,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def open_encoder_group(cfg: ExtractConfig, encoder: Encoder) -> EncoderGroup:
+    """Create (or reopen) the encoder's group in the store."""
+    views = cfg.source.views if cfg.source else ()
+    if cfg.dtype not in ("float16", "float32"):
+        raise BadInputError(f"--dtype {cfg.dtype!r}: choose float16 or float32")
+    itemsize = np.dtype(cfg.dtype).itemsize
+    n_views = len(views)
+    units = cfg.unit_rows or {
+        "object": unit_rows_for(max(1, n_views) * encoder.image_dim * itemsize),
+        "text": unit_rows_for(encoder.context_length * (encoder.text_width * itemsize + 4)),
+    }
+    store = FeatureStore(cfg.store, writable=True)
+    return store.create_group(encoder.key(views, cfg.dtype), group_attrs(encoder, views, cfg.dtype)
+                              | {"object_unit_rows": units["object"], "text_unit_rows": units["text"]},
+                              (n_views, encoder.image_dim), (encoder.context_length, encoder.text_width,
+                                                             encoder.image_dim), cfg.dtype, units)
+
+
+def requested(cfg: ExtractConfig) -> tuple[list[str], list[str]]:
+    """Object ids and unique annotation texts this run must cover."""
+    annotations = [a for path in cfg.annotations for a in load_annotations(path)]
+    if annotations:
+        objects = annotation_objects(annotations)
+    else:
+        objects = cfg.source.object_ids() if cfg.source else []
+    return (objects if cfg.source else []), annotation_texts(annotations)
+
+
+def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None) -> ExtractSummary:
+    """Encode everything the config asks for that the store does not hold yet."""
+    started = time.perf_counter()
+    object_ids, texts = requested(cfg)
+    encoder = encoder or load_encoder(cfg.encoder)
+    group = open_encoder_group(cfg, encoder)
+    summary = ExtractSummary(encoder_key=group.key, store=cfg.store)
+    with group.store.lock(group.key):
+        text_plans, summary.texts_skipped = group.plan("text", texts, cfg.force)
+        object_plans, summary.objects_skipped = group.plan("object", object_ids, cfg.force)
+        todo = [i for p in object_plans for i in p.ids]
+        if cfg.source is not None and not cfg.skip_bad:
+            cfg.source.check_objects(todo)
+        with tqdm(total=sum(len(p.ids) for p in text_plans), desc="texts", unit="txt",
+                  disable=not cfg.progress or not text_plans) as bar:
+            summary.texts_truncated = encode_text_units(encoder, group, text_plans, bar)
+        summary.texts_encoded = sum(len(p.ids) for p in text_plans)
+        if summary.texts_truncated:
+            warnings.warn(f"{summary.texts_truncated} annotation(s) were longer than the "
+                          f"{encoder.context_length}-token context and were truncated", stacklevel=2)
+        if object_plans:
+            with tqdm(total=len(todo) * group.n_views, desc="images", unit="img", disable=not cfg.progress) as bar:
+                summary.bad = encode_object_units(encoder, group, cfg.source, object_plans, cfg.batch_size,
+                                                  cfg.workers, cfg.skip_bad, bar)
+    summary.objects_bad = len(summary.bad)
+    summary.objects_encoded = len(todo) - summary.objects_bad
+    summary.images = summary.objects_encoded * group.n_views
+    summary.seconds = time.perf_counter() - started
+    return summary
