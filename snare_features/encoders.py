@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
@@ -143,7 +142,8 @@ class Encoder:
         self._text = getattr(self.model, "text", self.model)  # CustomTextCLIP keeps the tower in .text
         for part in ("token_embedding", "positional_embedding", "transformer", "ln_final", "attn_mask"):
             if getattr(self._text, part, None) is None:
-                raise BadInputError(f"model {name}: its text tower has no {part}; token features need a CLIP text transformer")
+                raise BadInputError(
+                    f"model {name}: its text tower has no {part}; token features need a CLIP text transformer")
 
     # -- identity -------------------------------------------------------------------------------
     @cached_property
@@ -214,9 +214,6 @@ class Encoder:
         outputs equal those of the full context), plus the pooled encode_text embedding."""
         tower = self._text
         ids, truncated = self.tokenize(texts)
-        if truncated:
-            warnings.warn(f"{truncated} annotation(s) longer than the {self.context_length}-token context were truncated",
-                          stacklevel=2)
         lengths = ids.argmax(dim=-1) + 1  # EOT has the highest id in CLIP's vocabulary
         cut = int(lengths.max())
         ids = ids[:, :cut].to(self.device)

@@ -113,7 +113,7 @@ class EncoderGroup:
             fs, folder = self.store.fs, self._marker_dir(kind)
             paths = fs.glob(f"{folder}/*.json") if fs.exists(folder) else []
             units = {}
-            for path, raw in (fs.cat(paths) if paths else {}).items():
+            for raw in (fs.cat(paths) if paths else {}).values():
                 m = json.loads(raw)
                 units[m["unit"]] = Unit(m["unit"], m["start"], m["n"], {int(k): v for k, v in m["bad"].items()})
             self._units[kind] = units
@@ -200,7 +200,8 @@ class EncoderGroup:
             raise MissingFeaturesError(
                 kind if kind == "object" else "annotation", missing,
                 f"Group {self.key} of {self.store.url}{why}; add them with `snare-feat extract {what} "
-                f"--model {self.attrs.get('model')} --pretrained {self.attrs.get('pretrained')} --store {self.store.url}`.",
+                f"--model {self.attrs.get('model')} --pretrained {self.attrs.get('pretrained')} "
+                f"--store {self.store.url}`.",
             )
         return np.fromiter((index[i] for i in ids), dtype=np.int64, count=len(ids))
 
