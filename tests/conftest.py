@@ -1,0 +1,82 @@
+"""Shared fixtures: real SNARE annotation files, screenshot folders made with PIL in the exact
+ShapeNetSem layout, and a real feature store written by the extract pipeline (tiny open_clip)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image, ImageDraw
+
+from snare_features.encoders import EncoderSpec
+from snare_features.extract import ExtractConfig, run_extract
+from snare_features.sources import ViewSource
+
+ROOT = Path(__file__).resolve().parents[1]
+SNARE = ROOT.parent / "shared" / "snare" / "folds_adversarial"
+TINY_CONFIG = ROOT / "tests" / "data" / "tiny-clip.json"
+
+
+def tiny_spec(precision: str = "fp32") -> EncoderSpec:
+    """The tiny open_clip config with random init: builds in milliseconds, same weights every time."""
+    return EncoderSpec(model=str(TINY_CONFIG), pretrained="none", device="cpu", precision=precision)
+
+
+def make_screenshots(root: Path, object_ids: Iterable[str], size: int = 32, views: Iterable[int] = range(14)) -> Path:
+    """RGBA screenshots `<root>/<id>/<id>-<k>.png`: a shape whose colour depends on the object and
+    whose position depends on the view, on a transparent background (as ShapeNetSem's are)."""
+    for object_id in object_ids:
+        seed = int(hashlib.md5(object_id.encode()).hexdigest()[:8], 16)
+        rng = np.random.default_rng(seed)
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3)) + (255,)
+        folder = root / object_id
+        folder.mkdir(parents=True, exist_ok=True)
+        for k in views:
+            img = Image.new("RGBA", (size, size), (0, 0, 0, 0))
+            x = (k * 5 + seed) % (size // 2)
+            ImageDraw.Draw(img).ellipse([x, size // 4, x + size // 2, size - 2], fill=colour)
+            img.save(folder / f"{object_id}-{k}.png")
+    return root
+
+
+def snare_entries(name: str) -> list[dict]:
+    return json.loads((SNARE / name).read_text())
+
+
+@dataclass
+class TinyStore:
+    store_path: Path
+    key: str
+    train: Path
+    val: Path
+    test: Path
+    screenshots: Path
+    spec: EncoderSpec
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> TinyStore:
+    """A real store over slices of the real SNARE files: val keeps its six one-object entries."""
+    base = tmp_path_factory.mktemp("tiny_store")
+    val_all = snare_entries("val.json")
+    folds = {
+        "train": val_all[200:500],
+        "val": val_all[:120] + [e for e in val_all if len(e["objects"]) == 1],
+        "test": snare_entries("test.json")[:100],
+    }
+    paths = {}
+    for name, entries in folds.items():
+        paths[name] = base / f"{name}.json"
+        paths[name].write_text(json.dumps(entries))
+    objects = list(dict.fromkeys(o for entries in folds.values() for e in entries for o in e["objects"]))
+    shots = make_screenshots(base / "screenshots", objects)
+    spec = tiny_spec()
+    summary = run_extract(ExtractConfig(source=ViewSource(shots), annotations=list(paths.values()), encoder=spec,
+                                        store=str(base / "features.zarr"), workers=0, progress=False))
+    return TinyStore(base / "features.zarr", summary.encoder_key, paths["train"], paths["val"], paths["test"],
+                     shots, spec)
