@@ -1,0 +1,352 @@
+"""SNARE's released CLIP features in and HDF5 out.
+
+`import_legacy` brings `shapenet-clipViT32-frames.json.gz` / `langfeat-512-clipViT32.json.gz` into the
+feature store through the same plan/write/marker path as extraction, so readers, chunking and
+incremental reruns behave as for extracted groups. The release holds pooled text only, so an
+imported group says so in its attrs (`text_tokens: false`).
+
+`export_h5` writes one encoder group as a single HDF5 file for tools that do not read Zarr.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from snare_features.encoders import TextFeatures
+from snare_features.errors import BadInputError, StoreError
+from snare_features.extract import _version
+from snare_features.sources import DEFAULT_VIEWS, SCREENSHOT_VIEWS
+from snare_features.store import EncoderGroup, FeatureStore, unit_rows_for
+
+LEGACY_SOURCE = "SNARE release"
+LEGACY_NOTE = "pooled text only; token features need snare-feat extract"
+_READ_CHARS = 1 << 22  # characters decoded from the gzip stream per refill
+_WS = " \t\n\r"
+
+
+# -- streaming reader ------------------------------------------------------------------------------
+def iter_vector_dict(path: str | Path, want: Callable[[str], bool] | None = None,
+                     window: int = _READ_CHARS) -> Iterator[tuple[str, np.ndarray]]:
+    """Stream a (gzipped) JSON object `{key: [numbers], ...}`: (key, float32 vector) for each key
+    `want` accepts (all when None); other values are skipped without building Python floats.
+
+    The real frames file is ~1 GB of JSON; `json.load` would hold the text plus ~56 M Python floats
+    at once, this holds one 4 M-character window and the vectors kept (as float32)."""
+    path = Path(path)
+    decoder = json.JSONDecoder()
+    opener = gzip.open if _is_gzip(path) else open
+    with opener(path, "rb") as raw, io.TextIOWrapper(raw, encoding="utf-8") as text:
+        buf, pos, eof = "", 0, False
+
+        def refill() -> bool:
+            nonlocal buf, pos, eof
+            if eof:
+                return False
+            try:
+                more = text.read(window)
+            except (OSError, EOFError, UnicodeDecodeError) as err:
+                raise BadInputError(f"{path}: cannot read ({type(err).__name__}: {err})") from None
+            buf, pos = buf[pos:] + more, 0
+            eof = not more
+            return bool(more)
+
+        def skip_ws() -> None:
+            nonlocal pos
+            while True:
+                while pos < len(buf) and buf[pos] in _WS:
+                    pos += 1
+                if pos < len(buf) or not refill():
+                    return
+
+        def expect(chars: str, where: str) -> str:
+            nonlocal pos
+            skip_ws()
+            if pos >= len(buf) or buf[pos] not in chars:
+                got = repr(buf[pos:pos + 20]) if pos < len(buf) else "the end of the file"
+                raise BadInputError(f"{path}: not a JSON object of vectors: expected {chars!r} {where}, got {got}")
+            pos += 1
+            return buf[pos - 1]
+
+        def decode(where: str) -> Any:
+            nonlocal pos
+            while True:
+                try:
+                    value, end = decoder.raw_decode(buf, pos)
+                    # a bare number (invalid here anyway) at the window's end may go on in the next read
+                    if end < len(buf) or eof or isinstance(value, (str, list, dict)):
+                        pos = end
+                        return value
+                except json.JSONDecodeError as err:
+                    if eof:
+                        raise BadInputError(f"{path}: invalid JSON {where}: {err}") from None
+                refill()
+
+        def skip_value(key: str) -> None:
+            nonlocal pos
+            if buf[pos] != "[":
+                decode(f"in the value of key {key!r}")
+                return
+            while True:  # a flat list of numbers holds no other ']'
+                end = buf.find("]", pos)
+                if end >= 0:
+                    pos = end + 1
+                    return
+                if not refill():
+                    raise BadInputError(f"{path}: key {key!r}: value ends early (truncated file?)")
+
+        expect("{", "at the start")
+        skip_ws()
+        if pos < len(buf) and buf[pos] == "}":
+            pos += 1
+        else:
+            while True:
+                expect('"', "before a key")
+                pos -= 1
+                key = decode("in a key")
+                expect(":", f"after key {key!r}")
+                skip_ws()
+                if pos >= len(buf):
+                    raise BadInputError(f"{path}: key {key!r}: no value (truncated file?)")
+                if want is None or want(key):
+                    yield key, _as_vector(path, key, decode(f"in the value of key {key!r}"))
+                else:
+                    skip_value(key)
+                if expect(",}", f"after the value of key {key!r}") == "}":
+                    break
+        skip_ws()
+        if pos < len(buf):
+            raise BadInputError(f"{path}: unexpected data after the JSON object: {buf[pos:pos + 20]!r}")
+
+
+def _is_gzip(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(2) == b"\x1f\x8b"
+    except FileNotFoundError:
+        raise BadInputError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise BadInputError(f"{path}: is a folder, expected a .json.gz file") from None
+
+
+def _as_vector(path: Path, key: str, value: Any) -> np.ndarray:
+    if not isinstance(value, list):
+        raise BadInputError(f"{path}: key {key!r}: expected a list of numbers, got {type(value).__name__}")
+    arr = np.asarray(value) if value else np.zeros(0)
+    if arr.ndim != 1 or arr.dtype.kind not in "fiu":
+        raise BadInputError(f"{path}: key {key!r}: expected a flat list of numbers")
+    if not np.isfinite(arr).all():
+        raise BadInputError(f"{path}: key {key!r}: vector holds non-finite values")
+    return arr.astype(np.float32)
+
+
+def load_legacy_frames(path: str | Path, views: Sequence[int] = DEFAULT_VIEWS,
+                       dim: int | None = None) -> tuple[dict[str, np.ndarray], int]:
+    """SNARE frames file -> {object id: (len(views), dim) float32} in file order, and the dim.
+
+    Every object must have every chosen view and every vector the same length: otherwise a clear
+    error naming the file and the key (training on an object with a silently missing view is wrong)."""
+    path = Path(path)
+    slot = {int(v): i for i, v in enumerate(views)}
+    objects: dict[str, np.ndarray] = {}
+    seen: dict[str, set[int]] = {}
+
+    def want(key: str) -> bool:
+        obj, sep, k = key.rpartition("-")
+        if not sep or not obj or not k.isdigit() or int(k) not in SCREENSHOT_VIEWS:
+            raise BadInputError(f"{path}: key {key!r} is not '<object id>-<view 0..13>' (SNARE frames format)")
+        seen.setdefault(obj, set())
+        return int(k) in slot
+
+    for key, vec in iter_vector_dict(path, want):
+        obj, _, k = key.rpartition("-")
+        if dim is None:
+            dim = len(vec)
+        if len(vec) != dim:
+            raise BadInputError(f"{path}: key {key!r}: vector has {len(vec)} values, expected {dim}")
+        if obj not in objects:
+            objects[obj] = np.full((len(slot), dim), np.nan, dtype=np.float32)
+        objects[obj][slot[int(k)]] = vec
+        seen[obj].add(int(k))
+    for obj, have in seen.items():
+        lacking = [v for v in slot if v not in have]
+        if lacking:
+            keys = ", ".join(repr(f"{obj}-{v}") for v in lacking)
+            raise BadInputError(f"{path}: object {obj!r} lacks view(s) {lacking}: no key {keys}")
+    if dim is None:
+        raise BadInputError(f"{path}: holds no vectors")
+    return {obj: objects[obj] for obj in seen}, dim
+
+
+def load_legacy_texts(path: str | Path, dim: int) -> dict[str, np.ndarray]:
+    """SNARE langfeat file -> {annotation: (dim,) float32}; a wrong-length vector names its key."""
+    path = Path(path)
+    out: dict[str, np.ndarray] = {}
+    for key, vec in iter_vector_dict(path):
+        if len(vec) != dim:
+            raise BadInputError(f"{path}: key {key!r}: vector has {len(vec)} values, expected {dim}")
+        out[key] = vec
+    return out
+
+
+# -- import ------------------------------------------------------------------------------------------
+def _legacy_attrs(name: str, views: tuple[int, ...], dim: int, dtype: str, files: dict[str, str]) -> dict[str, Any]:
+    return {
+        "model": "ViT-B-32",
+        "model_name": "ViT-B-32",
+        "pretrained": "openai",
+        "precision": "unknown (SNARE release; the reference code ran CLIP in fp16 on CUDA)",
+        "identity": {"source": LEGACY_SOURCE, "name": name, "views": list(views), "dtype": dtype},
+        "weights_hash": None,
+        "views": list(views),
+        "n_views": len(views),
+        "image_dim": dim,
+        "text_width": 1,
+        "embed_dim": dim,
+        "max_tokens": 1,
+        "dtype": dtype,
+        "text_tokens": False,
+        "source": LEGACY_SOURCE,
+        "note": LEGACY_NOTE,
+        "files": files,
+        "versions": {p: _version(p) for p in ("snare-feat", "zarr", "numpy")},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def _check_same(group: EncoderGroup, views: tuple[int, ...], dim: int, dtype: str) -> None:
+    a = group.attrs
+    if a.get("source") != LEGACY_SOURCE:
+        raise StoreError(f"{group.store.url}: group {group.key} exists and is not a SNARE-release import; "
+                         "choose another --name")
+    if list(a["views"]) != list(views) or int(a["image_dim"]) != dim or a["dtype"] != dtype:
+        raise StoreError(
+            f"{group.store.url}: group {group.key} holds views {a['views']}, dim {a['image_dim']}, {a['dtype']}; "
+            f"this import has views {list(views)}, dim {dim}, {dtype}: choose another --name")
+
+
+def import_legacy(store_url: str | Path, frames_json_gz: str | Path, langfeat_json_gz: str | Path | None,
+                  name: str, views: Sequence[int] = tuple(range(6, 14)), dtype: str = "float16") -> dict[str, Any]:
+    """Import SNARE's released features into encoder group `name`; rows already there are skipped."""
+    started = time.perf_counter()
+    views = tuple(int(v) for v in views)
+    if len(set(views)) != len(views) or not set(views) <= set(SCREENSHOT_VIEWS):
+        raise BadInputError(f"--views {list(views)}: distinct views in 0..13 expected")
+    if dtype not in ("float16", "float32"):
+        raise BadInputError(f"--dtype {dtype!r}: choose float16 or float32")
+    if not name or "/" in name or name.startswith(("_", ".")):
+        raise BadInputError(f"--name {name!r}: a group name must be non-empty, without '/', not starting with _ or .")
+    store = FeatureStore(store_url, writable=True)
+    dim = None
+    if name in store.keys():
+        dim = store.group(name).image_dim
+    frames, dim = load_legacy_frames(frames_json_gz, views, dim)
+    texts = load_legacy_texts(langfeat_json_gz, dim) if langfeat_json_gz is not None else {}
+    itemsize = np.dtype(dtype).itemsize
+    units = {"object": unit_rows_for(len(views) * dim * itemsize), "text": unit_rows_for(dim * itemsize + 10)}
+    files = {"frames": Path(frames_json_gz).name}
+    if langfeat_json_gz is not None:
+        files["langfeat"] = Path(langfeat_json_gz).name
+    summary: dict[str, Any] = {"encoder_key": name, "store": str(store_url), "views": list(views), "image_dim": dim,
+                               "dtype": dtype, "text_tokens": False, "note": LEGACY_NOTE}
+    with store.lock(name):
+        existed = name in store.keys()
+        group = store.create_group(name, _legacy_attrs(name, views, dim, dtype, files)
+                                   | {"object_unit_rows": units["object"], "text_unit_rows": units["text"]},
+                                   (len(views), dim), (1, 1, dim), dtype, units)
+        if existed:
+            _check_same(group, views, dim, dtype)
+        object_plans, summary["objects_skipped"] = group.plan("object", list(frames))
+        for plan in object_plans:
+            group.write_objects(plan, np.stack([frames.pop(i) for i in plan.ids]), {})
+        summary["objects_imported"] = sum(len(p.ids) for p in object_plans)
+        text_plans, summary["texts_skipped"] = group.plan("text", list(texts))
+        for plan in text_plans:
+            n = len(plan.ids)
+            group.write_texts(plan, TextFeatures(
+                tokens=np.zeros((n, 0, 1), np.float32), lengths=np.zeros(n, np.int32),
+                token_ids=np.zeros((n, 0), np.int32), pooled=np.stack([texts[t] for t in plan.ids])))
+        summary["texts_imported"] = sum(len(p.ids) for p in text_plans)
+    summary["seconds"] = round(time.perf_counter() - started, 2)
+    return summary
+
+
+# -- HDF5 export -------------------------------------------------------------------------------------
+def _h5_attr(value: Any) -> Any:
+    """HDF5 attrs hold scalars and strings; nested values go in as JSON text."""
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def _dataset(h5: Any, name: str, shape: tuple[int, ...], dtype: Any, **kw: Any) -> Any:
+    """Chunked (~1 MiB along the row axis) and gzip-compressed, unless empty (HDF5 cannot chunk 0-size)."""
+    if 0 in shape:
+        return h5.create_dataset(name, shape=shape, dtype=dtype, **kw)
+    item = np.dtype(dtype)
+    row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * (64 if item.kind == "O" else item.itemsize)
+    rows = max(1, min(shape[0], (1 << 20) // max(1, row_bytes)))
+    return h5.create_dataset(name, shape=shape, dtype=dtype, chunks=(rows, *shape[1:]), compression="gzip",
+                             compression_opts=4, shuffle=True, **kw)
+
+
+def _sorted_rows(group: EncoderGroup, kind: str) -> list[str]:
+    return [k for k, _ in sorted(group.rows(kind).items(), key=lambda kv: kv[1])]
+
+
+def export_h5(store_url: str | Path, key: str | None, out_path: str | Path, block: int = 2048) -> Path:
+    """Write one encoder group's complete, good rows as one HDF5 file; atomic (temp file + rename)."""
+    import h5py
+
+    out_path = Path(out_path)
+    group = FeatureStore(store_url, writable=False).group(key)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
+    strings = h5py.string_dtype("utf-8")
+    try:
+        with h5py.File(tmp, "w") as h5:
+            for k, v in group.attrs.items():
+                h5.attrs[k] = _h5_attr(v)
+            h5.attrs["encoder_key"] = group.key
+            h5.attrs["exported_from"] = str(store_url)
+            ids = _sorted_rows(group, "object")
+            img_dt = group.array("image").dtype
+            image = _dataset(h5, "image", (len(ids), group.n_views, group.image_dim), img_dt)
+            image.attrs["dims"] = "object,view,feature"
+            _dataset(h5, "object_id", (len(ids),), strings, data=np.array(ids, dtype=object))
+            for lo in range(0, len(ids), block):
+                image[lo:lo + block] = group.read_images(ids[lo:lo + block])
+            text_rows = sorted(group.rows("text").items(), key=lambda kv: kv[1])
+            texts = [t for t, _ in text_rows]
+            n = len(texts)
+            all_lengths = group.array("text_length")[:] if n else np.zeros(0, np.int32)
+            lengths = all_lengths[[r for _, r in text_rows]].astype(np.int32) if n else all_lengths
+            max_len = int(lengths.max()) if n else 0
+            tok_dt = group.array("text_tokens").dtype
+            _dataset(h5, "text", (n,), strings, data=np.array(texts, dtype=object))
+            tokens = _dataset(h5, "text_tokens", (n, max_len, group.text_width), tok_dt)
+            tokens.attrs["dims"] = "text,token,width"
+            token_id = _dataset(h5, "text_token_id", (n, max_len), np.int32)
+            _dataset(h5, "text_length", (n,), np.int32, data=lengths)
+            pooled = _dataset(h5, "text_pooled", (n, group.embed_dim), group.array("text_pooled").dtype)
+            for lo in range(0, n, block):
+                feats = group.read_texts(texts[lo:lo + block])
+                cut = feats.tokens.shape[1]
+                hi = lo + len(feats.lengths)
+                if cut:
+                    tokens[lo:hi, :cut] = feats.tokens
+                    token_id[lo:hi, :cut] = feats.token_ids
+                pooled[lo:hi] = feats.pooled
+        os.replace(tmp, out_path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return out_path
