@@ -47,3 +47,37 @@ def render(
         typer.echo(f"FAILED {failure['path']}: {failure['error']}", err=True)
     if report.failed:
         raise typer.Exit(1)
+
+
+@app.command("synth")
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="Benchmark folder: meshes/, screenshots/, folds/, objects.json.")],
+    objects: Annotated[int, typer.Option("--objects", min=20, help="Number of objects (SNARE has ~7,900).")] = 100,
+    seed: Annotated[int, typer.Option("--seed", help="Same seed and size: byte-identical JSON and meshes.")] = 0,
+    render: Annotated[bool, typer.Option("--render/--no-render", help="Render the screenshots too.")] = True,
+    size: Annotated[int, typer.Option("--size", min=8, help=SIZE_HELP)] = 224,
+    backend: Annotated[str, typer.Option("--backend", help=BACKEND_HELP, callback=check_backend)] = "auto",
+) -> None:
+    """Write a procedural SNARE benchmark: parametric objects, adversarial pairs, visual and blind descriptions.
+
+    Annotation files follow SNARE's schema (folds/{train,val,test}.json; test labels in
+    folds/test_answers.json); val and test objects never appear in train and one category is unseen in
+    training. Rendering is incremental, so a rerun only renders what is missing.
+
+    Examples:
+
+        snare-feat synth --out data/synth --objects 100 --seed 0
+
+        snare-feat synth --out data/synth-full --objects 7900 --no-render
+    """
+    from snare_features.synth import synthesize
+
+    try:
+        report = synthesize(out, n_objects=objects, seed=seed, render=render, size=size, backend=backend)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+    typer.echo(f"objects {report.objects}, entries {report.entries}, unseen in train: {report.unseen_categories}")
+    for failure in report.render_failures:
+        typer.echo(f"FAILED {failure['path']}: {failure['error']}", err=True)
+    if report.render_failures:
+        raise typer.Exit(1)

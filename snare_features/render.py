@@ -28,7 +28,7 @@ N_VIEWS = 14
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")  # preference order for one id
 ELEVATION_DEG = 25.0
 YFOV = np.pi / 4.5  # 40 degrees
-DISTANCE = float(np.sqrt(3) / 2 / np.sin(YFOV / 2))  # the unit box's bounding sphere fills the frame
+DISTANCE = float(0.8 / np.tan(YFOV / 2))  # the frame is 1.6 wide at the centre: a unit box fits at any azimuth
 FAILURES_FILE = "render_failures.json"
 PNG_TAIL = b"IEND\xaeB`\x82"
 

@@ -1,0 +1,95 @@
+"""A procedural SNARE: parametric objects, adversarial pairs and descriptions, written as SNARE's files.
+
+Layout under ``out``: ``meshes/<id>.ply`` (per-face colours), ``screenshots/<id>/<id>-<k>.png`` (the
+ShapeNetSem layout, from ``snare_features.render``), ``folds/{train,val,test}.json`` (SNARE's schema; test
+without labels, which are in ``folds/test_answers.json`` in the same order) and ``objects.json`` (each
+object's category, split and attributes). The same seed and size give byte-identical JSON and meshes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from snare_features.synth.folds import SynthObject, make_benchmark
+from snare_features.synth.shapes import CATEGORIES, build_mesh
+
+__all__ = ["SynthReport", "synthesize"]
+
+
+@dataclass
+class SynthReport:
+    """What ``synthesize`` wrote: object and entry counts per split, the unseen categories, render result."""
+
+    out: Path
+    objects: dict[str, int]
+    entries: dict[str, int]
+    unseen_categories: list[str]
+    render_failures: list[dict[str, str]] = field(default_factory=list)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write to a temp name then rename, so an interrupted run never leaves a half-written file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def dump_json(path: Path, value: object) -> None:
+    write_atomic(path, (json.dumps(value, indent=1, ensure_ascii=False) + "\n").encode())
+
+
+def object_record(obj: SynthObject) -> dict:
+    """objects.json entry: generic attribute names plus what they are called for this category."""
+    cat = CATEGORIES[obj.attrs.category]
+    return {"split": obj.split, "family": obj.family, **asdict(obj.attrs), "count_noun": cat.count_noun[1],
+            "part_noun": cat.part_noun[1], "side_noun": cat.side_noun[1]}
+
+
+def check_meshes_folder(folder: Path, ids: set[str]) -> None:
+    """Refuse to mix benchmarks: stale meshes of another seed or size would be rendered too."""
+    stale = sorted(p.name for p in folder.glob("*.ply") if p.stem not in ids) if folder.is_dir() else []
+    if stale:
+        raise ValueError(f"{folder} holds {len(stale)} meshes of another benchmark (e.g. {stale[0]}); "
+                         "use an empty --out folder")
+
+
+def synthesize(
+    out: Path,
+    n_objects: int = 100,
+    seed: int = 0,
+    render: bool = True,
+    size: int = 224,
+    backend: str = "auto",
+    progress: bool = True,
+) -> SynthReport:
+    """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes)."""
+    out = Path(out)
+    objects, folds = make_benchmark(n_objects, seed)
+    meshes = out / "meshes"
+    check_meshes_folder(meshes, {o.object_id for o in objects})
+    meshes.mkdir(parents=True, exist_ok=True)
+    (out / "folds").mkdir(exist_ok=True)
+    for obj in objects:
+        write_atomic(meshes / f"{obj.object_id}.ply", build_mesh(obj.attrs).export(file_type="ply"))
+    dump_json(out / "objects.json", {o.object_id: object_record(o) for o in objects})
+    for split in ("train", "val"):
+        dump_json(out / "folds" / f"{split}.json", folds[split])
+    dump_json(out / "folds" / "test.json", [{"annotation": e["annotation"], "objects": e["objects"]}
+                                            for e in folds["test"]])
+    dump_json(out / "folds" / "test_answers.json", [{"ans": e["ans"], "visual": e["visual"]} for e in folds["test"]])
+    report = SynthReport(
+        out=out,
+        objects={s: sum(o.split == s for o in objects) for s in folds},
+        entries={s: len(v) for s, v in folds.items()},
+        unseen_categories=sorted({o.attrs.category for o in objects} - {o.attrs.category for o in objects
+                                                                         if o.split == "train"}),
+    )
+    if render:
+        from snare_features.render import render_meshes
+
+        report.render_failures = render_meshes(meshes, out / "screenshots", size=size, backend=backend,
+                                               progress=progress).failed
+    return report

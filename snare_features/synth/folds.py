@@ -1,0 +1,149 @@
+"""Objects in families of near-duplicates, adversarial pairs within a family, and object-disjoint splits.
+
+A family is a base object plus variants that each change one different attribute, so a base-variant
+pair differs in one attribute and a variant-variant pair in two (SNARE pairs objects of one category).
+Splits are drawn per family, so val and test objects never appear in train, and one category (chosen
+by the seed) appears only in val and test.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+from snare_features.synth.language import SHAPE_ATTRIBUTES, describe, differing
+from snare_features.synth.shapes import CATEGORIES, PALETTE, Attrs
+
+FAMILY_SIZE = 5
+MIN_OBJECTS = 20
+SPLIT_FRACTIONS = {"val": 0.1, "test": 0.2}  # of families; the rest is train
+SIZE_RATIO = (1.5, 1.8)  # a changed height or width differs at least this much: clearly visible
+P_VISUAL = 0.47  # pairs that differ only in colour must be visual, so ask a little under half
+ENTRIES_PER_PAIR = 3
+P_EXTRA_ENTRY = 0.17  # about 6.3 entries per object, as SNARE's 50,000 entries over 7,900 objects
+
+
+@dataclass(frozen=True)
+class SynthObject:
+    """An object of the benchmark with its place in it."""
+
+    object_id: str
+    attrs: Attrs
+    family: int
+    split: str
+
+
+def object_id(seed: int, index: int) -> str:
+    """A ShapeNetSem-like 32-hex id, a pure function of the seed and the object's index."""
+    return hashlib.sha256(f"snare-synth/{seed}/{index}".encode()).hexdigest()[:32]
+
+
+def sample_base(rng: np.random.Generator, category: str) -> Attrs:
+    """A random object of a category (floats rounded so the JSON and the mesh agree exactly)."""
+    cat = CATEGORIES[category]
+    return Attrs(
+        category=category,
+        height=round(float(rng.uniform(*cat.height)), 4),
+        width=round(float(rng.uniform(*cat.width)), 4),
+        count=int(rng.choice(cat.counts)),
+        part=bool(rng.random() < 0.5),
+        side=bool(rng.random() < 0.5),
+        colour=str(rng.choice(list(PALETTE))),
+    )
+
+
+def vary(rng: np.random.Generator, base: Attrs, attribute: str) -> Attrs:
+    """A copy of ``base`` with one attribute changed by a clearly visible amount."""
+    cat = CATEGORIES[base.category]
+    value = getattr(base, attribute)
+    if attribute in ("height", "width"):
+        ratio = float(rng.uniform(*SIZE_RATIO))
+        new: object = round(value * ratio if rng.random() < 0.5 else value / ratio, 4)
+    elif attribute == "count":
+        new = int(rng.choice([c for c in cat.counts if abs(c - value) >= 2]))
+    elif attribute == "colour":
+        new = str(rng.choice([c for c in PALETTE if c != value]))
+    else:
+        new = not value
+    fields = {k: getattr(base, k) for k in Attrs.__dataclass_fields__}
+    return Attrs(**{**fields, attribute: new})
+
+
+def family_sizes(n_objects: int) -> list[int]:
+    """Families of FAMILY_SIZE; a remainder of 2-4 is its own family, a lone remainder joins the last."""
+    if n_objects < MIN_OBJECTS:
+        raise ValueError(f"need at least {MIN_OBJECTS} objects for train, val and test, got {n_objects}")
+    sizes = [FAMILY_SIZE] * (n_objects // FAMILY_SIZE)
+    rest = n_objects % FAMILY_SIZE
+    if rest == 1:
+        sizes[-1] += 1
+    elif rest:
+        sizes.append(rest)
+    return sizes
+
+
+def make_family(rng: np.random.Generator, category: str, size: int) -> list[Attrs]:
+    """A base object and size - 1 variants, each changing a different attribute."""
+    base = sample_base(rng, category)
+    changed = rng.choice([*SHAPE_ATTRIBUTES, "colour"], size=size - 1, replace=False)
+    return [base, *(vary(rng, base, str(a)) for a in changed)]
+
+
+def assign_splits(rng: np.random.Generator, categories: list[str], unseen: str) -> list[str]:
+    """A split per family: the unseen category's families go to val and test, the quotas fill from the rest."""
+    n = len(categories)
+    quota = {s: max(1, round(f * n)) for s, f in SPLIT_FRACTIONS.items()}
+    splits = ["train"] * n
+    held = [i for i, c in enumerate(categories) if c == unseen]
+    for k, i in enumerate(held):  # alternate val / test in proportion to the quotas
+        splits[i] = "val" if k % (1 + quota["test"] // quota["val"]) == 0 else "test"
+    seen = [i for i in rng.permutation(n) if categories[i] != unseen]
+    for split in ("val", "test"):
+        for _ in range(max(0, quota[split] - splits.count(split))):
+            splits[seen.pop()] = split
+    if "train" not in splits:
+        raise ValueError("too few families for a train split")
+    return splits
+
+
+def pair_entries(rng: np.random.Generator, a: SynthObject, b: SynthObject) -> list[dict]:
+    """SNARE entries for one pair: a few descriptions, each of a random target, visual or blind."""
+    n = ENTRIES_PER_PAIR + int(rng.random() < P_EXTRA_ENTRY)
+    has_shape_difference = any(k != "colour" for k in differing(a.attrs, b.attrs))
+    entries: list[dict] = []
+    seen: set[tuple[str, str]] = set()
+    for _ in range(4 * n):
+        if len(entries) == n:
+            break
+        target, other = (a, b) if rng.random() < 0.5 else (b, a)
+        visual = not has_shape_difference or bool(rng.random() < P_VISUAL)
+        text = describe(rng, target.attrs, other.attrs, visual)
+        if (text, target.object_id) in seen:
+            continue
+        seen.add((text, target.object_id))
+        order = [target, other] if rng.random() < 0.5 else [other, target]
+        entries.append({"visual": visual, "annotation": text, "objects": [o.object_id for o in order],
+                        "ans": order.index(target)})
+    return entries
+
+
+def make_benchmark(n_objects: int, seed: int) -> tuple[list[SynthObject], dict[str, list[dict]]]:
+    """All objects and the labelled entries of each split, reproducible from the seed."""
+    rng = np.random.default_rng(seed)
+    order = [str(c) for c in rng.permutation(list(CATEGORIES))]
+    unseen = order[0]
+    sizes = family_sizes(n_objects)
+    categories = [order[i % len(order)] for i in range(len(sizes))]
+    splits = assign_splits(rng, categories, unseen)
+    objects: list[SynthObject] = []
+    folds: dict[str, list[dict]] = {"train": [], "val": [], "test": []}
+    for family, (category, size, split) in enumerate(zip(categories, sizes, splits, strict=True)):
+        members = [SynthObject(object_id(seed, len(objects) + i), attrs, family, split)
+                   for i, attrs in enumerate(make_family(rng, category, size))]
+        objects += members
+        for a, b in combinations(members, 2):
+            folds[split] += pair_entries(rng, a, b)
+    return objects, folds

@@ -1,0 +1,116 @@
+"""Referring expressions for a target against a distractor of the same category, true by construction.
+
+A description is built from one attribute on which the two objects differ, so it holds for the target
+and not for the distractor. Size words are relative (comparatives like "the taller one" need both
+objects in view). Visual descriptions always name the target's colour; blind ones never name a colour.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from snare_features.synth.shapes import CATEGORIES, Attrs, Category
+
+SHAPE_ATTRIBUTES = ("height", "width", "count", "part", "side")
+COLOUR_WORDS: dict[str, tuple[str, ...]] = {"grey": ("grey", "gray"), "purple": ("purple", "violet")}
+NUMBER_WORDS = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five", 6: "six", 7: "seven", 8: "eight"}
+
+# {np} is a noun phrase ("mug", "red mug", "one", "red one"). Size templates by (attribute, bigger?).
+SIZE_TEMPLATES: dict[tuple[str, bool], tuple[str, ...]] = {
+    ("height", True): ("the taller {np}", "the {np} that is taller", "a tall {np}", "the higher {np}",
+                       "tall {np}", "the {np} that stands taller"),
+    ("height", False): ("the shorter {np}", "the {np} that is shorter", "a short {np}", "the lower {np}",
+                        "short {np}", "the squatter {np}"),
+    ("width", True): ("the wider {np}", "the broader {np}", "a wide {np}", "the {np} that is wider",
+                      "wide {np}", "the chunkier {np}"),
+    ("width", False): ("the narrower {np}", "the slimmer {np}", "a narrow {np}", "the {np} that is thinner",
+                       "narrow {np}", "the skinnier {np}"),
+}
+NO_NOUN_TEMPLATES: dict[tuple[str, bool], tuple[str, ...]] = {
+    ("height", True): ("the taller of the two", "whichever is taller"),
+    ("height", False): ("the shorter of the two", "whichever is shorter"),
+    ("width", True): ("the wider of the two", "whichever is wider"),
+    ("width", False): ("the narrower of the two", "whichever is narrower"),
+}
+HAS_TEMPLATES = ("the {np} with {a}", "a {np} with {a}", "the {np} that has {a}", "{np} with {a}")
+HAS_NOT_TEMPLATES = ("the {np} without {a}", "the {np} with no {bare}", "a {np} without {a}",
+                     "{np} with no {bare}", "the {np} that has no {bare}")
+SIDE_SUFFIXES = ("", " on one side", " on the side", " on its side")
+COUNT_TEMPLATES = ("the {np} with {n} {noun}", "a {np} with {n} {noun}", "the {np} that has {n} {noun}",
+                   "{np} with {n} {noun}")
+MORE_TEMPLATES = ("the {np} with more {plural}", "the {np} that has more {plural}")
+FEWER_TEMPLATES = ("the {np} with fewer {plural}", "the {np} that has fewer {plural}")
+COLOUR_TEMPLATES = ("the {c} {noun}", "a {c} {noun}", "the {c} one", "the {noun} that is {c}", "{c} {noun}")
+
+
+def differing(a: Attrs, b: Attrs) -> list[str]:
+    """The attributes (of SHAPE_ATTRIBUTES and "colour") on which two objects differ."""
+    return [k for k in (*SHAPE_ATTRIBUTES, "colour") if getattr(a, k) != getattr(b, k)]
+
+
+def pick(rng: np.random.Generator, options: tuple[str, ...] | list[str]) -> str:
+    return options[int(rng.integers(len(options)))]
+
+
+def colour_word(rng: np.random.Generator, colour: str) -> str:
+    return pick(rng, COLOUR_WORDS.get(colour, (colour,)))
+
+
+def count_phrase(rng: np.random.Generator, cat: Category, target: Attrs, other: Attrs, np_: str) -> str:
+    """Exact counts ("with three legs") or comparisons ("with more legs")."""
+    singular, plural = cat.count_noun
+    if rng.random() < 0.3:
+        return pick(rng, MORE_TEMPLATES if target.count > other.count else FEWER_TEMPLATES).format(
+            np=np_, plural=plural)
+    n = target.count
+    words = ("one", "a single") if n == 1 else (NUMBER_WORDS[n],)
+    return pick(rng, COUNT_TEMPLATES).format(np=np_, n=pick(rng, words), noun=singular if n == 1 else plural)
+
+
+def part_phrase(rng: np.random.Generator, nouns: tuple[str, str], present: bool, np_: str, side: bool) -> str:
+    """Presence or absence of a part; the one-sided part may say where it is."""
+    a, bare = nouns
+    if present:
+        return pick(rng, HAS_TEMPLATES).format(np=np_, a=a) + (pick(rng, SIDE_SUFFIXES) if side else "")
+    return pick(rng, HAS_NOT_TEMPLATES).format(np=np_, a=a, bare=bare)
+
+
+def tidy(text: str) -> str:
+    """Fix articles: "a one with a lid" / "one with a lid" -> "the one ...", "a orange" -> "an orange"."""
+    for start in ("a one ", "one "):
+        if text.startswith(start):
+            text = "the one " + text[len(start):]
+    return re.sub(r"\ba ([aeiou])", r"an \1", text)
+
+
+def describe(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool) -> str:
+    """A tidied description, see ``phrase``."""
+    return tidy(phrase(rng, target, other, visual))
+
+
+def phrase(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool) -> str:
+    """A description true of ``target`` and false of ``other``; visual ones name the target's colour.
+
+    Raises ValueError for a blind description of a pair that differs only in colour.
+    """
+    cat = CATEGORIES[target.category]
+    diff = differing(target, other)
+    shape = [k for k in diff if k != "colour"]
+    if not visual and not shape:
+        raise ValueError("a blind description needs a shape difference")
+    noun = pick(rng, cat.nouns) if rng.random() < 0.75 else "one"
+    if visual and "colour" in diff and (not shape or rng.random() < 0.5):
+        return pick(rng, COLOUR_TEMPLATES).format(c=colour_word(rng, target.colour), noun=pick(rng, cat.nouns))
+    attribute = pick(rng, shape)
+    np_ = f"{colour_word(rng, target.colour)} {noun}" if visual else noun
+    if attribute in ("height", "width"):
+        key = (attribute, getattr(target, attribute) > getattr(other, attribute))
+        if not visual and rng.random() < 0.2:
+            return pick(rng, NO_NOUN_TEMPLATES[key])
+        return pick(rng, SIZE_TEMPLATES[key]).format(np=np_)
+    if attribute == "count":
+        return count_phrase(rng, cat, target, other, np_)
+    nouns = cat.part_noun if attribute == "part" else cat.side_noun
+    return part_phrase(rng, nouns, getattr(target, attribute), np_, side=attribute == "side")

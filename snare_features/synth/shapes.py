@@ -1,0 +1,346 @@
+"""Parametric object categories built from trimesh primitives (no booleans: parts simply overlap).
+
+Every category has the same six attributes, so pairs and descriptions are generic: a height and a width
+(proportions; renders are scaled to a unit box), a part count, an optional part, a part on the +X side
+only (seen from some of the ring views, hidden by the body from the others) and a palette colour.
+Objects are built Z-up with the front facing -Y, then turned Y-up for export (the OBJ / glTF convention).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from trimesh.transformations import rotation_matrix, translation_matrix
+
+# Named colours (RGB). No white: the background is white.
+PALETTE: dict[str, tuple[int, int, int]] = {
+    "red": (200, 30, 30),
+    "orange": (235, 125, 20),
+    "yellow": (230, 205, 35),
+    "green": (40, 150, 55),
+    "blue": (30, 75, 205),
+    "purple": (125, 50, 165),
+    "pink": (240, 125, 175),
+    "brown": (120, 72, 32),
+    "black": (30, 30, 30),
+    "grey": (135, 135, 135),
+}
+SIDE = "side"  # name of the one-sided part, so tests and analysis can find it
+Z_UP_TO_Y_UP = rotation_matrix(-np.pi / 2, [1, 0, 0])
+
+
+@dataclass(frozen=True)
+class Attrs:
+    """One object's attributes; ``count``, ``part`` and ``side`` mean what its Category names them."""
+
+    category: str
+    height: float
+    width: float
+    count: int
+    part: bool
+    side: bool
+    colour: str
+
+
+@dataclass(frozen=True)
+class Part:
+    """A named piece of an object; accent pieces get a darker shade of the object's colour."""
+
+    name: str
+    mesh: trimesh.Trimesh
+    accent: bool = False
+
+
+@dataclass(frozen=True)
+class Category:
+    """A parametric category: attribute ranges, the words for its parts, and its builder."""
+
+    name: str
+    nouns: tuple[str, ...]
+    height: tuple[float, float]
+    width: tuple[float, float]
+    count_noun: tuple[str, str]  # singular, plural
+    counts: tuple[int, ...]
+    part_noun: tuple[str, str]  # with an article ("a lid"), bare ("lid")
+    side_noun: tuple[str, str]
+    build: Callable[[Attrs], list[Part]]
+
+
+# --- primitives (Z up) -----------------------------------------------------------------------------
+
+
+def box(size: tuple[float, float, float], center: tuple[float, float, float]) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=size, transform=translation_matrix(center))
+
+
+def disc(radius: float, height: float, x: float = 0.0, y: float = 0.0, z: float = 0.0) -> trimesh.Trimesh:
+    """A Z-axis cylinder standing on height z."""
+    return trimesh.creation.cylinder(
+        radius=radius, height=height, sections=20, transform=translation_matrix((x, y, z + height / 2))
+    )
+
+
+def rod(start: tuple[float, float, float], end: tuple[float, float, float], radius: float) -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(radius=radius, segment=np.array([start, end]), sections=10)
+
+
+def ball(radius: float, center: tuple[float, float, float]) -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=1, radius=radius).apply_translation(center)
+
+
+def loop(major: float, minor: float, center: tuple[float, float, float]) -> trimesh.Trimesh:
+    """A ring standing in the XZ plane (a handle seen from the front)."""
+    ring = trimesh.creation.torus(major_radius=major, minor_radius=minor, major_sections=20, minor_sections=6)
+    return ring.apply_transform(rotation_matrix(np.pi / 2, [1, 0, 0])).apply_translation(center)
+
+
+def lathe(profile: list[tuple[float, float]]) -> trimesh.Trimesh:
+    """A closed solid of revolution about Z from (radius, z) points going up (ends on the axis)."""
+    return trimesh.creation.revolve(np.array([(0.0, profile[0][1]), *profile, (0.0, profile[-1][1])]), sections=20)
+
+
+def spread(n: int, lo: float, hi: float) -> np.ndarray:
+    """n positions evenly inside (lo, hi), excluding the ends."""
+    return np.linspace(lo, hi, n + 2)[1:-1]
+
+
+# --- categories ------------------------------------------------------------------------------------
+
+
+def mug(a: Attrs) -> list[Part]:
+    h, r = a.height, a.width / 2
+    parts = [Part("body", disc(r, h))]
+    parts += [Part("band", disc(r * 1.07, 0.07 * h, z=z), True) for z in spread(a.count, 0, h) - 0.035 * h]
+    if a.part:
+        parts += [Part("lid", disc(r * 1.08, 0.06 * h, z=h), True), Part("lid", ball(0.2 * r, (0, 0, 1.07 * h)), True)]
+    if a.side:
+        parts.append(Part(SIDE, loop(0.3 * h, 0.055 * h, (r, 0, 0.5 * h)), True))
+    return parts
+
+
+def chair(a: Attrs) -> list[Part]:
+    w, h, d, seat = a.width, a.height, 0.45, 0.45
+    parts = [Part("seat", box((w, d, 0.05), (0, 0, seat)))]
+    parts += [Part("leg", box((0.04, 0.04, seat), (x, y, seat / 2))) for x in (-w / 2 + 0.03, w / 2 - 0.03)
+              for y in (-d / 2 + 0.03, d / 2 - 0.03)]
+    parts += [Part("post", box((0.04, 0.04, h - seat), (x, d / 2 - 0.03, (h + seat) / 2))) for x in (-w / 2 + 0.03,
+              w / 2 - 0.03)]
+    parts.append(Part("rail", box((w, 0.05, 0.08), (0, d / 2 - 0.03, h - 0.04))))
+    parts += [Part("slat", box((0.05, 0.03, h - seat - 0.08), (x, d / 2 - 0.03, (h + seat - 0.08) / 2)), True)
+              for x in spread(a.count, -w / 2, w / 2)]
+    if a.part:
+        for x in (-w / 2 - 0.03, w / 2 + 0.03):
+            parts += [Part("arm", box((0.06, d, 0.04), (x, 0, seat + 0.25))),
+                      Part("arm", box((0.04, 0.04, 0.25), (x, -d / 2 + 0.03, seat + 0.125)))]
+    if a.side:  # a height lever under the seat; the seat hides it from the other side
+        parts += [Part(SIDE, rod((w / 2 - 0.12, 0, seat - 0.05), (w / 2 + 0.1, -0.06, seat - 0.05), 0.02), True),
+                  Part(SIDE, ball(0.05, (w / 2 + 0.1, -0.06, seat - 0.05)), True)]
+    return parts
+
+
+def table(a: Attrs) -> list[Part]:
+    w, h, d = a.width, a.height, 0.7
+    parts = [Part("top", box((w, d, 0.05), (0, 0, h - 0.025)))]
+    if a.count == 1:
+        parts += [Part("leg", disc(0.06, h - 0.05)), Part("leg", disc(0.3, 0.04))]
+    else:
+        xs = (-w / 2 + 0.06, w / 2 - 0.06) if a.count == 4 else (-w / 2 + 0.06, 0.0, w / 2 - 0.06)
+        parts += [Part("leg", box((0.06, 0.06, h - 0.05), (x, y, (h - 0.05) / 2))) for x in xs
+                  for y in (-d / 2 + 0.06, d / 2 - 0.06)]
+    if a.part:
+        parts.append(Part("shelf", box((w * 0.85, d * 0.8, 0.03), (0, 0, 0.2 * h)), True))
+    if a.side:
+        parts += [Part(SIDE, box((0.32, 0.5, 0.12), (w / 2 - 0.22, 0, h - 0.11)), True),
+                  Part(SIDE, ball(0.03, (w / 2 - 0.05, 0, h - 0.11)), True)]
+    return parts
+
+
+def lamp(a: Attrs) -> list[Part]:
+    h, w = a.height, a.width
+    base_r, base_h = 0.17, 0.3
+    parts = [Part("base", lathe([(0.12, 0), (base_r, 0.1), (base_r, 0.22), (0.08, base_h)])),
+             Part("pole", rod((0, 0, base_h), (0, 0, h), 0.02))]
+    xs = [0.0] if a.count == 1 else [-0.9 * w, 0.0, 0.9 * w]
+    if len(xs) > 1:
+        parts.append(Part("pole", rod((xs[0], 0, h), (xs[-1], 0, h), 0.02)))
+    for x in xs:
+        parts.append(Part("bulb", ball(0.06, (x, 0, h + 0.05)), True))
+        if a.part:
+            parts.append(Part("shade", lathe([(w / 2, h - 0.05), (w / 4, h + 0.2)]).apply_translation((x, 0, 0))))
+    if a.side:  # a switch box on the thick base
+        parts.append(Part(SIDE, box((0.14, 0.12, 0.12), (base_r + 0.03, 0, 0.13)), True))
+    return parts
+
+
+def bottle(a: Attrs) -> list[Part]:
+    h, r = a.height, a.width / 2
+    parts = [Part("body", lathe([(r, 0), (r, 0.65 * h), (0.35 * r, 0.85 * h), (0.3 * r, h)]))]
+    parts += [Part("ridge", disc(r * 1.06, 0.04 * h, z=z), True) for z in spread(a.count, 0, 0.6 * h)]
+    if a.part:
+        parts.append(Part("cap", disc(0.38 * r, 0.1 * h, z=h), True))
+    if a.side:
+        parts.append(Part(SIDE, loop(0.15 * h, 0.03 * h, (r, 0, 0.45 * h)), True))
+    return parts
+
+
+def bookshelf(a: Attrs) -> list[Part]:
+    w, h, d = a.width, a.height, 0.35
+    parts = [Part("panel", box((0.03, d, h), (x, 0, h / 2))) for x in (-w / 2, w / 2)]
+    parts += [Part("board", box((w, d, 0.03), (0, 0, z))) for z in (0.015, h - 0.015)]
+    parts.append(Part("back", box((w, 0.02, h), (0, d / 2 - 0.01, h / 2))))
+    parts += [Part("shelf", box((w, d, 0.025), (0, 0, z)), True) for z in spread(a.count, 0, h)]
+    if a.part:  # a row of books on the bottom board
+        n = max(3, int(w / 0.08))
+        parts += [Part("book", box((0.05, d * 0.7, 0.18), (x, 0, 0.12)), True)
+                  for x in spread(n, -w / 2, w / 2 - 0.15 * w)]
+    if a.side:
+        parts += [Part(SIDE, rod((w / 2 + 0.04, y, 0), (w / 2 + 0.04, y, 0.85 * h), 0.015), True)
+                  for y in (-0.11, 0.11)]
+        parts += [Part(SIDE, rod((w / 2 + 0.04, -0.11, z), (w / 2 + 0.04, 0.11, z), 0.012), True)
+                  for z in np.arange(0.2, 0.85 * h, 0.22)]
+    return parts
+
+
+def dresser(a: Attrs) -> list[Part]:
+    w, h, d = a.width, a.height, 0.45
+    parts = [Part("body", box((w, d, h), (0, 0, h / 2)))]
+    step = (h - 0.1) / a.count
+    for i in range(a.count):
+        z = 0.05 + step * (i + 0.5)
+        parts += [Part("drawer", box((w * 0.9, 0.02, step * 0.8), (0, -d / 2 - 0.01, z)), True),
+                  Part("drawer", ball(0.025, (0, -d / 2 - 0.03, z)))]
+    if a.part:
+        parts.append(Part("mirror", box((w * 0.7, 0.03, 0.5 * h), (0, d / 2 - 0.05, h * 1.25)), True))
+    if a.side:
+        parts += [Part(SIDE, box((0.16, d * 0.8, 0.03), (w / 2 + 0.08, 0, 0.5 * h)), True),
+                  Part(SIDE, box((0.03, d * 0.8, 0.12), (w / 2 + 0.015, 0, 0.5 * h - 0.06)), True)]
+    return parts
+
+
+def sofa(a: Attrs) -> list[Part]:
+    w, h, d, seat = a.width, a.height, 0.85, 0.4
+    parts = [Part("base", box((w, d, seat), (0, 0, seat / 2))),
+             Part("back", box((w, 0.2, h - seat), (0, d / 2 - 0.1, (h + seat) / 2)))]
+    cw = (w - 0.04) / a.count
+    parts += [Part("cushion", box((cw - 0.04, d - 0.25, 0.1), (-w / 2 + 0.02 + cw * (i + 0.5), -0.1, seat + 0.05)),
+                   True) for i in range(a.count)]
+    edge = w / 2
+    if a.part:
+        parts += [Part("arm", box((0.18, d, 0.62), (x, 0, 0.31))) for x in (-w / 2 - 0.09, w / 2 + 0.09)]
+        edge += 0.18
+    if a.side:  # a magazine pocket hanging on the outside of the +X end
+        parts.append(Part(SIDE, box((0.06, 0.45, 0.25), (edge + 0.03, -0.05, 0.2)), True))
+    return parts
+
+
+def vase(a: Attrs) -> list[Part]:
+    h, r = a.height, a.width / 2
+    foot = 0.12 * h if a.part else 0.0
+    parts = [Part("body", lathe([(0.6 * r, foot), (r, foot + 0.4 * h), (0.45 * r, foot + 0.85 * h),
+                                  (0.55 * r, foot + h)]))]
+    if a.part:
+        parts += [Part("foot", disc(0.7 * r, 0.03 * h), True), Part("foot", disc(0.3 * r, foot))]
+    for x in spread(a.count, -0.5 * r, 0.5 * r):
+        parts += [Part("stem", rod((0, 0, foot + 0.6 * h), (x, 0, foot + 1.35 * h), 0.012)),
+                  Part("flower", ball(0.09 * h, (x, 0, foot + 1.35 * h)), True)]
+    if a.side:  # a spout pointing +X at mid height
+        spout = trimesh.creation.cone(radius=0.12 * h, height=0.3 * h, sections=16)
+        spout.apply_transform(rotation_matrix(np.pi / 2, [0, 1, 0])).apply_translation((0.85 * r, 0, foot + 0.45 * h))
+        parts.append(Part(SIDE, spout, True))
+    return parts
+
+
+def bench(a: Attrs) -> list[Part]:
+    w, h, d = a.width, a.height, 0.4
+    parts = [Part("seat", box((w, d, 0.05), (0, 0, h - 0.025)))]
+    xs = np.linspace(-w / 2 + 0.05, w / 2 - 0.05, a.count // 2)
+    parts += [Part("leg", box((0.05, 0.05, h - 0.05), (x, y, (h - 0.05) / 2))) for x in xs for y in (-0.15, 0.15)]
+    if a.part:
+        parts += [Part("back", box((w, 0.04, 0.3), (0, d / 2 - 0.02, h + 0.25)), True)]
+        parts += [Part("back", box((0.04, 0.04, 0.4), (x, d / 2 - 0.02, h + 0.15))) for x in (xs[0], xs[-1])]
+    if a.side:  # a storage box under the +X end of the seat
+        parts.append(Part(SIDE, box((0.3, 0.3, 0.14), (w / 2 - 0.2, 0, h - 0.12)), True))
+    return parts
+
+
+def bed(a: Attrs) -> list[Part]:
+    w, h, length = a.width, a.height, 2.0
+    parts = [Part("frame", box((w, length, 0.3), (0, 0, 0.15))),
+             Part("mattress", box((w * 0.96, length * 0.95, 0.2), (0, 0, 0.4)), True),
+             Part("headboard", box((w, 0.06, h), (0, length / 2, h / 2)))]
+    pw = w * 0.9 / a.count
+    parts += [Part("pillow", box((pw * 0.85, 0.3, 0.1), (x, length / 2 - 0.25, 0.55))) for x in
+              spread(a.count, -w * 0.45 - pw / 2, w * 0.45 + pw / 2)]
+    if a.part:
+        parts.append(Part("footboard", box((w, 0.05, 0.6), (0, -length / 2, 0.3))))
+    if a.side:  # a low nightstand by the head on the +X side
+        parts.append(Part(SIDE, box((0.3, 0.35, 0.3), (w / 2 + 0.15, length / 2 - 0.3, 0.15)), True))
+    return parts
+
+
+def trash_can(a: Attrs) -> list[Part]:
+    h, r = a.height, a.width / 2
+    parts = [Part("body", lathe([(0.85 * r, 0), (r, h)]))]
+    parts += [Part("band", disc(r * 1.05, 0.05 * h, z=z), True) for z in spread(a.count, 0, 0.9 * h)]
+    if a.part:
+        parts += [Part("lid", disc(1.05 * r, 0.05 * h, z=h), True),
+                  Part("lid", box((0.5 * r, 0.06, 0.06), (0, 0, 1.08 * h)), True)]
+    if a.side:  # a foot pedal at the bottom of the +X side
+        parts += [Part(SIDE, box((0.18, 0.2, 0.04), (0.85 * r + 0.06, 0, 0.04)), True)]
+    return parts
+
+
+CATEGORIES: dict[str, Category] = {c.name: c for c in (
+    Category("mug", ("mug", "cup", "coffee mug"), (0.8, 1.2), (0.6, 0.9), ("band", "bands"), (1, 3),
+             ("a lid", "lid"), ("a handle", "handle"), mug),
+    Category("chair", ("chair", "dining chair", "side chair"), (0.85, 1.1), (0.4, 0.6), ("slat", "slats"),
+             (1, 3, 5), ("armrests", "armrests"), ("a lever", "lever"), chair),
+    Category("table", ("table", "desk table", "dining table"), (0.5, 0.8), (0.9, 1.3), ("leg", "legs"),
+             (1, 4, 6), ("a lower shelf", "lower shelf"), ("a drawer", "drawer"), table),
+    Category("lamp", ("lamp", "table lamp", "desk lamp"), (0.8, 1.1), (0.25, 0.4), ("bulb", "bulbs"), (1, 3),
+             ("a shade", "shade"), ("a switch box", "switch box"), lamp),
+    Category("bottle", ("bottle", "flask", "jug"), (1.0, 1.5), (0.4, 0.65), ("ridge", "ridges"), (1, 3),
+             ("a cap", "cap"), ("a handle", "handle"), bottle),
+    Category("bookshelf", ("bookshelf", "bookcase", "shelving unit"), (1.0, 1.6), (0.6, 1.0),
+             ("shelf", "shelves"), (1, 3, 5), ("books", "books"), ("a ladder", "ladder"), bookshelf),
+    Category("dresser", ("dresser", "chest of drawers", "cabinet"), (0.6, 1.1), (0.6, 1.1), ("drawer", "drawers"),
+             (1, 3, 5), ("a mirror", "mirror"), ("a side shelf", "side shelf"), dresser),
+    Category("sofa", ("sofa", "couch", "settee"), (0.7, 1.0), (1.4, 2.0), ("cushion", "cushions"), (1, 3),
+             ("armrests", "armrests"), ("a side pocket", "side pocket"), sofa),
+    Category("vase", ("vase", "urn", "pot"), (0.8, 1.3), (0.4, 0.7), ("flower", "flowers"), (1, 3),
+             ("a foot", "foot"), ("a spout", "spout"), vase),
+    Category("bench", ("bench", "park bench", "seat bench"), (0.35, 0.55), (1.0, 1.6), ("leg", "legs"), (4, 6, 8),
+             ("a backrest", "backrest"), ("a storage box", "storage box"), bench),
+    Category("bed", ("bed", "single bed", "cot"), (0.8, 1.2), (0.9, 1.5), ("pillow", "pillows"), (1, 3),
+             ("a footboard", "footboard"), ("a nightstand", "nightstand"), bed),
+    Category("trash_can", ("trash can", "bin", "garbage can"), (0.6, 1.0), (0.35, 0.6), ("band", "bands"), (1, 3),
+             ("a lid", "lid"), ("a pedal", "pedal"), trash_can),
+)}
+
+
+def shade(colour: str, accent: bool) -> np.ndarray:
+    """RGBA of a palette colour; accents are darker (black ones lighter) so parts stand apart."""
+    rgb = np.array(PALETTE[colour], dtype=float)
+    if accent:
+        rgb = rgb * 0.6 if rgb.mean() > 60 else rgb + 60
+    return np.append(np.clip(rgb, 0, 255), 255).astype(np.uint8)
+
+
+def build_parts(attrs: Attrs) -> list[Part]:
+    """The object's named parts, Z up (front -Y, the one-sided part on +X)."""
+    return CATEGORIES[attrs.category].build(attrs)
+
+
+def build_mesh(attrs: Attrs, colours: dict[str, tuple[int, int, int, int]] | None = None) -> trimesh.Trimesh:
+    """One Y-up mesh with per-face colours; ``colours`` overrides the colour of parts by name (for tests)."""
+    meshes = []
+    for part in build_parts(attrs):
+        mesh = part.mesh.copy()
+        override = (colours or {}).get(part.name)
+        mesh.visual.face_colors = override if override is not None else shade(attrs.colour, part.accent)
+        meshes.append(mesh)
+    mesh = trimesh.util.concatenate(meshes)
+    return mesh.apply_transform(Z_UP_TO_Y_UP)

@@ -1,0 +1,201 @@
+"""The procedural benchmark: SNARE schema, truthful descriptions, disjoint splits, reproducibility, renders."""
+
+from __future__ import annotations
+
+import json
+import re
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from snare_features.render import is_complete, render_views
+from snare_features.sources import load_annotations
+from snare_features.synth import synthesize
+from snare_features.synth.folds import make_benchmark
+from snare_features.synth.language import COLOUR_WORDS
+from snare_features.synth.shapes import CATEGORIES, PALETTE, SIDE, Attrs, build_mesh, shade
+
+COLOURS = set(PALETTE) | {w for words in COLOUR_WORDS.values() for w in words} | {"white", "gold", "silver"}
+NUMBERS = {"one": 1, "a single": 1, "two": 2, "three": 3, "four": 4, "five": 5, "six": 6, "eight": 8}
+FIELDS = set(Attrs.__dataclass_fields__)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("synth")
+    synthesize(out, n_objects=30, seed=3, size=32, progress=False)
+    return out
+
+
+def read(path: Path) -> object:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def labelled(bench: Path, split: str) -> list[dict]:
+    """Entries with labels; test's come from the separate answer file."""
+    if split != "test":
+        return read(bench / "folds" / f"{split}.json")
+    answers = read(bench / "folds" / "test_answers.json")
+    return [{**e, **a} for e, a in zip(read(bench / "folds" / "test.json"), answers, strict=True)]
+
+
+def attrs_of(record: dict) -> Attrs:
+    return Attrs(**{k: v for k, v in record.items() if k in FIELDS})
+
+
+def holds(text: str, obj: Attrs, other: Attrs, record: dict) -> bool:
+    """An independent reading of a description: every property it states is true of ``obj``."""
+    cat = CATEGORIES[obj.category]
+    text = f" {text} "
+    for noun in sorted(cat.nouns, key=len, reverse=True):
+        text = re.sub(rf"\b{noun}\b", "<noun>", text)
+    text = re.sub(rf"\b{record['part_noun']}\b", "<part>", text)
+    text = re.sub(rf"\b{record['side_noun']}\b", "<side>", text)
+    words = set(re.findall(r"[a-z<>]+", text))
+    checks = []
+    for word in words & COLOURS:
+        checks.append(word in COLOUR_WORDS.get(obj.colour, (obj.colour,)))
+    for attribute, up, down in (("height", {"taller", "tall", "higher"}, {"shorter", "short", "lower", "squatter"}),
+                                ("width", {"wider", "broader", "wide", "chunkier"},
+                                 {"narrower", "slimmer", "narrow", "thinner", "skinnier"})):
+        if words & up:
+            checks.append(getattr(obj, attribute) > getattr(other, attribute))
+        if words & down:
+            checks.append(getattr(obj, attribute) < getattr(other, attribute))
+    singular, plural = cat.count_noun
+    for number, n in NUMBERS.items():
+        if re.search(rf" {number} ({singular}|{plural}) ", text):
+            checks.append(obj.count == n)
+    if re.search(rf" more {plural} ", text):
+        checks.append(obj.count > other.count)
+    if re.search(rf" fewer {plural} ", text):
+        checks.append(obj.count < other.count)
+    for token, attribute in (("<part>", "part"), ("<side>", "side")):
+        if re.search(rf"(without|no) (an? )?{token}", text):
+            checks.append(not getattr(obj, attribute))
+        elif re.search(rf"(with|has) (an? )?{token}", text):
+            checks.append(getattr(obj, attribute))
+    assert checks or re.search(r"\bone\b", text), f"nothing checkable in {text!r}"
+    return bool(checks) and all(checks)
+
+
+def test_files_follow_the_snare_schema_and_layout(bench: Path) -> None:
+    objects = read(bench / "objects.json")
+    for split in ("train", "val"):
+        entries = read(bench / "folds" / f"{split}.json")
+        assert entries and all(list(e) == ["visual", "annotation", "objects", "ans"] for e in entries)
+        assert all(isinstance(e["visual"], bool) and e["ans"] in (0, 1) and len(e["objects"]) == 2 for e in entries)
+        loaded = load_annotations(bench / "folds" / f"{split}.json")
+        assert [(a.annotation, list(a.objects), a.ans, a.visual) for a in loaded] == [
+            (e["annotation"], e["objects"], e["ans"], e["visual"]) for e in entries]
+    test = read(bench / "folds" / "test.json")
+    assert test and all(list(e) == ["annotation", "objects"] for e in test)
+    assert all(a.ans is None and a.visual is None for a in load_annotations(bench / "folds" / "test.json"))
+    answers = read(bench / "folds" / "test_answers.json")
+    assert len(answers) == len(test) and all(list(a) == ["ans", "visual"] for a in answers)
+    assert len(objects) == 30
+    for object_id in objects:
+        assert re.fullmatch(r"[0-9a-f]{32}", object_id)
+        assert (bench / "meshes" / f"{object_id}.ply").is_file()
+        assert is_complete(bench / "screenshots", object_id)
+    used = {o for s in ("train", "val", "test") for e in labelled(bench, s) for o in e["objects"]}
+    assert used == set(objects)
+
+
+def test_every_description_is_true_of_the_target_and_false_of_the_distractor(bench: Path) -> None:
+    objects = read(bench / "objects.json")
+    for split in ("train", "val", "test"):
+        for e in labelled(bench, split):
+            target, other = (attrs_of(objects[o]) for o in (e["objects"][e["ans"]], e["objects"][1 - e["ans"]]))
+            record = objects[e["objects"][e["ans"]]]
+            assert holds(e["annotation"], target, other, record), e
+            assert not holds(e["annotation"], other, target, record), e
+
+
+def test_blind_descriptions_name_no_colour_and_visual_ones_do() -> None:
+    _, folds = make_benchmark(400, seed=11)
+    entries = [e for split in folds.values() for e in split]
+    for e in entries:
+        words = set(re.findall(r"[a-z]+", e["annotation"]))
+        assert bool(words & COLOURS) == e["visual"], e
+    visual = np.mean([e["visual"] for e in entries])
+    assert 0.4 < visual < 0.6
+    texts = [e["annotation"] for e in entries]
+    assert any(re.search(r"\b(taller|wider|shorter|narrower) of the two\b", t) for t in texts)  # comparative
+    assert sum(any(f" {c.side_noun[0]}" in t for c in CATEGORIES.values()) for t in texts) > 50  # one-sided
+
+
+def test_splits_are_object_disjoint_with_an_unseen_category_and_adversarial_pairs(bench: Path) -> None:
+    objects = read(bench / "objects.json")
+    ids = {s: {o for e in labelled(bench, s) for o in e["objects"]} for s in ("train", "val", "test")}
+    for a, b in combinations(ids.values(), 2):
+        assert not a & b
+    for split, members in ids.items():
+        assert all(objects[o]["split"] == split for o in members)
+    categories = {s: {objects[o]["category"] for o in members} for s, members in ids.items()}
+    assert (categories["val"] | categories["test"]) - categories["train"]
+    for split in ("train", "val", "test"):
+        for e in labelled(bench, split):
+            a, b = (attrs_of(objects[o]) for o in e["objects"])
+            assert a.category == b.category
+            diff = [k for k in FIELDS - {"category"} if getattr(a, k) != getattr(b, k)]
+            assert 1 <= len(diff) <= 2, e
+            for k in set(diff) & {"height", "width"}:
+                assert max(getattr(a, k), getattr(b, k)) / min(getattr(a, k), getattr(b, k)) >= 1.4
+            if "count" in diff:
+                assert abs(a.count - b.count) >= 2
+
+
+def test_same_seed_gives_identical_bytes_and_another_seed_other_ids(tmp_path: Path) -> None:
+    runs = [tmp_path / name for name in ("a", "b", "c")]
+    for out, seed in zip(runs, (5, 5, 6), strict=True):
+        synthesize(out, n_objects=25, seed=seed, render=False)
+    files = sorted(p.relative_to(runs[0]) for p in runs[0].rglob("*") if p.is_file())
+    assert len(files) == 25 + 5
+    assert sorted(p.relative_to(runs[1]) for p in runs[1].rglob("*") if p.is_file()) == files
+    assert all((runs[0] / f).read_bytes() == (runs[1] / f).read_bytes() for f in files)
+    assert not set(read(runs[0] / "objects.json")) & set(read(runs[2] / "objects.json"))
+    with pytest.raises(ValueError, match="another benchmark"):
+        synthesize(runs[0], n_objects=25, seed=6, render=False)
+    with pytest.raises(ValueError, match="at least"):
+        make_benchmark(10, seed=0)
+
+
+def test_meshes_are_y_up_with_face_colours(bench: Path) -> None:
+    objects = read(bench / "objects.json")
+    object_id, record = next(iter(objects.items()))
+    mesh = trimesh.load(bench / "meshes" / f"{object_id}.ply")
+    assert mesh.visual.kind == "face"
+    found = {tuple(int(v) for v in c) for c in np.unique(mesh.visual.face_colors, axis=0)}
+    main, accent = (tuple(int(v) for v in shade(record["colour"], a)) for a in (False, True))
+    assert main in found and found <= {main, accent}
+    assert mesh.bounds[0][1] == pytest.approx(0.0, abs=1e-6)  # stands on y = 0
+
+
+@pytest.mark.parametrize("category", sorted(CATEGORIES))
+def test_one_sided_part_is_seen_from_some_ring_views_and_hidden_from_others(category: str) -> None:
+    cat = CATEGORIES[category]
+    attrs = Attrs(category, float(np.mean(cat.height)), float(np.mean(cat.width)), max(cat.counts), True, True,
+                  "grey")
+    views = render_views(build_mesh(attrs, {SIDE: (255, 0, 255, 255)}), 48)[6:]
+    r, g, b = (np.stack(views)[..., i].astype(int) for i in range(3))
+    counts = ((r > 100) & (b > 100) & (g < 80)).sum(axis=(1, 2))
+    assert counts[2] >= 5, counts  # azimuth 90 faces the +X side
+    assert counts[6] == 0, counts  # azimuth 270: the body is in front of it
+
+
+def test_synth_cli(tmp_path: Path) -> None:
+    import cli.render_cmds  # noqa: F401  registers the commands on the shared app
+    from cli.app import app
+
+    out = tmp_path / "bench"
+    result = CliRunner().invoke(app, ["synth", "--out", str(out), "--objects", "20", "--seed", "1", "--no-render"])
+    assert result.exit_code == 0, result.output
+    assert "unseen in train" in result.output
+    assert len(read(out / "objects.json")) == 20 and not (out / "screenshots").exists()
+    result = CliRunner().invoke(app, ["synth", "--out", str(out), "--objects", "5"])
+    assert result.exit_code != 0
