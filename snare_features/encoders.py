@@ -104,7 +104,7 @@ def _create(spec: EncoderSpec, name: str):
             f"them where there is: python -c \"import open_clip; open_clip.create_model('{name}', "
             f"pretrained='{pretrained}')\" fills ~/.cache/huggingface; copy that cache here, or pass "
             "--pretrained /path/to/checkpoint.pt (a state_dict saved with torch.save) or --pretrained "
-            "local-dir:DIR; --pretrained none builds random weights."
+            "local-dir:DIR; --pretrained none builds random weights. HF_HUB_OFFLINE=1 fails fast with no network."
         ) from None
 
 

@@ -149,6 +149,8 @@ def encode_object_units(encoder: Encoder, group: EncoderGroup, source: ViewSourc
     pin = encoder.device.type == "cuda"
     for i, views, error in iter_decoded(source, ids, encoder.preprocess, workers, pin):
         buf, offset = items[i]
+        if pending and pending[0][0] is not buf:
+            flush()  # batches never span units: a unit's values do not depend on its neighbours
         if error is not None:
             if not skip_bad:
                 raise BadInputError(error)

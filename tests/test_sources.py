@@ -1,0 +1,98 @@
+"""Sources: the real SNARE files load, bad input names the file and entry, images are normalised."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import SNARE
+from PIL import Image
+
+from snare_features.errors import BadInputError
+from snare_features.sources import (
+    ViewSource,
+    annotation_objects,
+    annotation_texts,
+    load_annotations,
+    load_rgb,
+    parse_views,
+)
+
+
+def test_real_snare_files_load_with_their_quirks():
+    val = load_annotations(SNARE / "val.json")
+    test = load_annotations(SNARE / "test.json")
+    assert (len(val), len(test)) == (2310, 8751)
+    assert len(annotation_objects(val)) == 371 and len(annotation_objects(test)) == 1357
+    assert sum(a.visual for a in val) == 1164
+    assert sum(len(a.objects) == 1 for a in val) == 6
+    assert all(a.ans is None and a.visual is None for a in test)
+    assert len(set(annotation_texts(val)) | set(annotation_texts(test))) == 9260
+    assert any(not t.isascii() for t in annotation_texts(test))  # curly quotes survive
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"objects": ["a", "b"], "ans": 0}, "'annotation'"),
+    ({"annotation": "x", "objects": "ab", "ans": 0}, "'objects'"),
+    ({"annotation": "x", "objects": ["a", "b"], "ans": 2}, "'ans'"),
+    ({"annotation": "x", "objects": ["a", "b"], "ans": 0, "visual": "yes"}, "'visual'"),
+])
+def test_malformed_entry_names_file_and_index(tmp_path, entry, message):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps([{"annotation": "ok", "objects": ["a", "b"], "ans": 1}, entry]))
+    with pytest.raises(BadInputError, match=rf"bad.json: entry 1: {message}"):
+        load_annotations(path)
+
+
+def test_not_json_and_not_a_list(tmp_path):
+    (tmp_path / "a.json").write_text("{not json")
+    (tmp_path / "b.json").write_text('{"annotation": "x"}')
+    with pytest.raises(BadInputError, match="a.json: not valid JSON"):
+        load_annotations(tmp_path / "a.json")
+    with pytest.raises(BadInputError, match="b.json: expected a JSON list"):
+        load_annotations(tmp_path / "b.json")
+
+
+def test_parse_views_keeps_order():
+    assert parse_views("6-13") == tuple(range(6, 14))
+    assert parse_views("0,2,9-7") == (0, 2, 9, 8, 7)
+    with pytest.raises(BadInputError):
+        parse_views("6-x")
+    with pytest.raises(BadInputError):
+        parse_views("1,1")
+
+
+def test_rgba_composited_on_white_and_modes_converted(tmp_path):
+    rgba = np.zeros((4, 4, 4), np.uint8)
+    rgba[0, 0] = (255, 0, 0, 255)
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "rgba.png")
+    Image.fromarray(np.full((4, 4), 7, np.uint8), "L").save(tmp_path / "grey.png")
+    Image.new("P", (4, 4), 3).save(tmp_path / "pal.png")
+    out = np.asarray(load_rgb(tmp_path / "rgba.png"))
+    assert tuple(out[0, 0]) == (255, 0, 0) and tuple(out[1, 1]) == (255, 255, 255)
+    assert tuple(np.asarray(load_rgb(tmp_path / "grey.png"))[0, 0]) == (7, 7, 7)
+    assert load_rgb(tmp_path / "pal.png").mode == "RGB"
+
+
+def test_truncated_and_non_image_files_are_named(tmp_path):
+    Image.new("RGB", (64, 64), "red").save(tmp_path / "ok.png")
+    (tmp_path / "cut.png").write_bytes((tmp_path / "ok.png").read_bytes()[:60])
+    (tmp_path / "text.png").write_text("hello")
+    for name in ("cut.png", "text.png"):
+        with pytest.raises(BadInputError, match=name):
+            load_rgb(tmp_path / name)
+    with pytest.raises(BadInputError, match="missing.png: view image not found"):
+        load_rgb(tmp_path / "missing.png")
+
+
+def test_view_sources(tmp_path):
+    for k in range(3):
+        (tmp_path / "obj").mkdir(exist_ok=True)
+        Image.new("RGB", (4, 4)).save(tmp_path / "obj" / f"v{k}.png")
+    folder = ViewSource(tmp_path, views=(2, 0), layout="folder")
+    assert [p.name for p in folder.view_paths("obj")] == ["v2.png", "v0.png"]
+    shots = ViewSource(tmp_path, views=(6, 7))
+    assert [p.name for p in shots.view_paths("obj")] == ["obj-6.png", "obj-7.png"]
+    with pytest.raises(BadInputError, match="no folder for object 'nope'"):
+        shots.view_paths("nope")
+    with pytest.raises(BadInputError, match="have no folder"):
+        shots.check_objects(["obj", "nope"])
