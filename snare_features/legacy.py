@@ -16,14 +16,13 @@ import json
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from snare_features.encoders import TextFeatures
 from snare_features.errors import BadInputError, StoreError
-from snare_features.extract import _version
 from snare_features.sources import DEFAULT_VIEWS, SCREENSHOT_VIEWS
 from snare_features.store import EncoderGroup, FeatureStore, unit_rows_for
 
@@ -222,6 +221,13 @@ def _legacy_attrs(name: str, views: tuple[int, ...], dim: int, dtype: str, files
     }
 
 
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def _check_same(group: EncoderGroup, views: tuple[int, ...], dim: int, dtype: str) -> None:
     a = group.attrs
     if a.get("source") != LEGACY_SOURCE:
@@ -269,6 +275,8 @@ def import_legacy(store_url: str | Path, frames_json_gz: str | Path, langfeat_js
             group.write_objects(plan, np.stack([frames.pop(i) for i in plan.ids]), {})
         summary["objects_imported"] = sum(len(p.ids) for p in object_plans)
         text_plans, summary["texts_skipped"] = group.plan("text", list(texts))
+        if text_plans:
+            from snare_features.encoders import TextFeatures  # imports torch (~0.6 GB RSS): only when needed
         for plan in text_plans:
             n = len(plan.ids)
             group.write_texts(plan, TextFeatures(
