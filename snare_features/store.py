@@ -277,9 +277,8 @@ class EncoderGroup:
         size = self.unit_rows("object")
         arr = self.array("image")
         block = np.full((size, *arr.shape[1:]), np.nan, dtype=arr.dtype)
-        block[: len(image)] = _checked_cast(image, arr.dtype, self.key)
-        for offset in bad:
-            block[offset] = np.nan
+        good = np.setdiff1d(np.arange(len(image)), list(bad))
+        block[good] = _checked_cast(image[good], arr.dtype, self.key)
         arr[plan.start:plan.start + size] = block
         self.write_marker("object", plan, bad)
 

@@ -1,0 +1,242 @@
+"""Extraction into the store: equality with direct encoding, incremental reruns, bad input,
+kill -9 and resume, concurrent writers, and the full 9,260 real SNARE annotations."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT, SNARE, make_screenshots, tiny_spec
+from PIL import Image
+
+from snare_features.encoders import load_encoder
+from snare_features.errors import BadInputError, MissingFeaturesError, StoreError
+from snare_features.extract import ExtractConfig, run_extract
+from snare_features.sources import ViewSource, load_rgb
+from snare_features.store import FeatureStore
+from snare_features.summary import verify_store
+
+IDS = [f"{i:02d}" + "ab" * 15 for i in range(24)]
+SMALL_UNITS = {"object": 4, "text": 16}
+
+
+def annotations_file(path: Path, ids: list[str]) -> Path:
+    entries = [{"visual": i % 2 == 0, "annotation": f"the object number {i}", "objects": [ids[i], ids[i + 1]],
+                "ans": i % 2} for i in range(len(ids) - 1)]
+    path.write_text(json.dumps(entries))
+    return path
+
+
+def config(tmp_path: Path, store: str = "s.zarr", **kw) -> ExtractConfig:
+    shots = tmp_path / "shots"
+    if not shots.exists():
+        make_screenshots(shots, IDS)
+    ann = annotations_file(tmp_path / "ann.json", IDS)
+    defaults = dict(source=ViewSource(shots), annotations=[ann], encoder=tiny_spec(), store=str(tmp_path / store),
+                    workers=0, unit_rows=SMALL_UNITS, progress=False, dtype="float32")
+    return ExtractConfig(**(defaults | kw))
+
+
+def arrays(store_path: Path) -> dict[str, np.ndarray]:
+    group = FeatureStore(store_path).group()
+    names = ("object_id", "image", "text", "text_tokens", "text_length", "text_token_id", "text_pooled")
+    return {name: group.array(name)[:] for name in names}
+
+
+def assert_same_store(a: Path, b: Path) -> None:
+    left, right = arrays(a), arrays(b)
+    for name in left:
+        np.testing.assert_array_equal(left[name], right[name], err_msg=name)
+
+
+def test_store_rows_equal_direct_encoding(tmp_path):
+    cfg = config(tmp_path, batch_size=16)
+    summary = run_extract(cfg)
+    assert (summary.objects_encoded, summary.texts_encoded) == (24, 23)
+    group = FeatureStore(cfg.store).group(summary.encoder_key)
+    enc = load_encoder(tiny_spec())
+    views = torch.stack([enc.preprocess(load_rgb(tmp_path / "shots" / IDS[5] / f"{IDS[5]}-{k}.png"))
+                         for k in range(6, 14)])
+    np.testing.assert_allclose(group.read_images([IDS[5]])[0], enc.encode_images(views), atol=1e-5)
+    texts = ["the object number 3", "the object number 0"]
+    feats = group.read_texts(texts)
+    with torch.inference_mode():
+        pooled = enc.model.encode_text(enc.tokenizer(texts)).numpy()
+    np.testing.assert_allclose(feats.pooled, pooled, atol=1e-5)
+    assert feats.tokens.shape == (2, int(feats.lengths.max()), enc.text_width)
+    assert verify_store(FeatureStore(cfg.store)) == []
+
+
+def test_float16_default_and_chunks_of_a_megabyte(tmp_path):
+    cfg = config(tmp_path, dtype="float16", unit_rows=None)
+    run_extract(cfg)
+    group = FeatureStore(cfg.store).group()
+    image = group.array("image")
+    assert image.dtype == np.float16 and image.metadata.dimension_names == ("object", "view", "feature")
+    assert np.prod(image.chunks) * 2 >= 2**20 and np.prod(group.array("text_tokens").chunks) * 2 >= 2**20
+    xr = pytest.importorskip("xarray")
+    ds = xr.open_zarr(cfg.store, group=group.key, consolidated=False)
+    assert ds["image"].dims == ("object", "view", "feature")
+
+
+def test_rerun_encodes_only_what_is_new_and_force_redoes(tmp_path):
+    first = config(tmp_path)
+    first.annotations = [annotations_file(tmp_path / "part.json", IDS[:10])]
+    run_extract(first)
+    second = run_extract(config(tmp_path))
+    assert (second.objects_encoded, second.objects_skipped) == (14, 10)
+    assert (second.texts_encoded, second.texts_skipped) == (14, 9)
+    again = run_extract(config(tmp_path))
+    assert (again.objects_encoded, again.texts_encoded) == (0, 0)
+    forced = run_extract(config(tmp_path, force=True))
+    assert forced.objects_encoded == 24 and forced.objects_skipped == 0
+    assert sorted(FeatureStore(tmp_path / "s.zarr").group().object_ids()) == sorted(IDS)
+
+
+def test_bad_images_are_named_and_skip_bad_records_them(tmp_path):
+    cfg = config(tmp_path)
+    (tmp_path / "shots" / IDS[6] / f"{IDS[6]}-9.png").write_bytes(b"not a png")
+    (tmp_path / "shots" / IDS[13] / f"{IDS[13]}-7.png").unlink()
+    with pytest.raises(BadInputError, match=f"{IDS[6]}-9.png: not a readable image"):
+        run_extract(cfg)
+    group = FeatureStore(cfg.store).group()
+    assert set(group.object_ids()) == set(IDS[:4])  # the units before the bad one are kept
+    summary = run_extract(config(tmp_path, skip_bad=True))
+    assert set(summary.bad) == {IDS[6], IDS[13]} and "view image not found" in summary.bad[IDS[13]]
+    group = FeatureStore(cfg.store).group()
+    assert set(group.object_ids()) == set(IDS) - {IDS[6], IDS[13]}
+    assert set(group.bad()) == {IDS[6], IDS[13]}
+    with pytest.raises(MissingFeaturesError, match="recorded as bad"):
+        group.read_images([IDS[6]])
+    assert verify_store(FeatureStore(cfg.store)) == []  # bad rows are excused, never zero/random
+
+
+def test_unknown_object_id_fails_before_encoding(tmp_path):
+    cfg = config(tmp_path)
+    ann = json.loads(cfg.annotations[0].read_text())
+    ann.append({"annotation": "ghost", "objects": ["f" * 32, IDS[0]], "ans": 0, "visual": True})
+    cfg.annotations[0].write_text(json.dumps(ann))
+    with pytest.raises(BadInputError, match="have no folder, e.g. 'f{32}'"):
+        run_extract(cfg)
+
+
+def test_all_real_snare_annotations(tmp_path):
+    """Every unique annotation of the real val and test files (9,260), tiny model."""
+    cfg = ExtractConfig(annotations=[SNARE / "val.json", SNARE / "test.json"], encoder=tiny_spec(),
+                        store=str(tmp_path / "s.zarr"), progress=False)
+    summary = run_extract(cfg)
+    assert summary.texts_encoded == 9260 and summary.texts_truncated == 0
+    group = FeatureStore(cfg.store).group()
+    curly = next(t for t in group.texts() if not t.isascii())
+    feats = group.read_texts([curly, "the mug with the thinner handle"[:0] or group.texts()[0]])
+    enc = load_encoder(tiny_spec())
+    with torch.inference_mode():
+        pooled = enc.model.encode_text(enc.tokenizer([curly])).numpy()
+    np.testing.assert_allclose(feats.pooled[:1].astype(np.float32), pooled, atol=2e-3, rtol=2e-3)
+    assert int(group.array("text_length")[:].max()) <= 40
+
+
+WRITER = """
+import sys, json
+sys.path.insert(0, {tests!r})
+from conftest import tiny_spec
+from pathlib import Path
+from snare_features.extract import ExtractConfig, run_extract
+from snare_features.sources import ViewSource
+cfg = ExtractConfig(source=ViewSource(Path({shots!r})), annotations=[Path({ann!r})], encoder=tiny_spec(),
+                    store={store!r}, workers=0, unit_rows={units!r}, progress=False, dtype="float32", batch_size=8)
+print(json.dumps(run_extract(cfg).as_dict()))
+"""
+
+
+def writer(tmp_path: Path, store: str) -> subprocess.Popen:
+    cfg = config(tmp_path)
+    script = WRITER.format(tests=str(ROOT / "tests"), shots=str(cfg.source.root), ann=str(cfg.annotations[0]),
+                           store=str(tmp_path / store), units=SMALL_UNITS)
+    return subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT)
+
+
+def markers(store: Path) -> list[Path]:
+    return sorted(store.glob("_units/*/object/*.json"))
+
+
+def test_kill_9_then_rerun_equals_clean_run_without_redoing_units(tmp_path):
+    global IDS
+    ids_before, IDS = IDS, [f"{i:02d}" + "cd" * 15 for i in range(64)]  # 16 units of 4 objects
+    try:
+        store = tmp_path / "killed.zarr"
+        proc = writer(tmp_path, "killed.zarr")
+        deadline = time.time() + 120
+        while len(markers(store)) < 3 and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        finished = {p.name: p.read_bytes() for p in markers(store)}
+        assert 3 <= len(finished) < 16, "the run must be killed mid-way"
+        resumed = run_extract(config(tmp_path, store="killed.zarr", batch_size=8))
+        assert resumed.objects_encoded == 64 - 4 * len(finished)  # finished units are not recomputed
+        assert all(p.read_bytes() == finished[p.name] for p in markers(store) if p.name in finished)
+        run_extract(config(tmp_path, store="clean.zarr", batch_size=8))
+        assert_same_store(store, tmp_path / "clean.zarr")
+        assert verify_store(FeatureStore(store)) == []
+    finally:
+        IDS = ids_before
+
+
+def test_second_writer_on_the_same_group_is_refused_clearly(tmp_path):
+    global IDS
+    ids_before, IDS = IDS, [f"{i:02d}" + "ef" * 15 for i in range(48)]
+    try:
+        store = tmp_path / "shared.zarr"
+        first = writer(tmp_path, "shared.zarr")
+        deadline = time.time() + 120
+        while not list(store.glob("_locks/*.lock")) and time.time() < deadline and first.poll() is None:
+            time.sleep(0.005)
+        with pytest.raises(StoreError, match=r"is being written by pid \d+"):
+            run_extract(config(tmp_path, store="shared.zarr"))
+        out, err = first.communicate(timeout=120)
+        assert first.returncode == 0, err
+        assert json.loads(out.splitlines()[-1])["objects_encoded"] == 48
+        assert run_extract(config(tmp_path, store="shared.zarr")).objects_skipped == 48
+        assert verify_store(FeatureStore(store)) == []
+    finally:
+        IDS = ids_before
+
+
+def test_two_processes_on_different_groups_of_one_store(tmp_path):
+    cfg = config(tmp_path)
+    other = config(tmp_path, encoder=tiny_spec("bf16"))
+    proc = writer(tmp_path, "s.zarr")
+    run_extract(other)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    store = FeatureStore(cfg.store)
+    assert len(store.keys()) == 2 and verify_store(store) == []
+    assert all(len(store.group(k).object_ids()) == 24 for k in store.keys())
+
+
+def test_rgba_screenshot_row_equals_encode_image_of_that_file(tmp_path):
+    shots = tmp_path / "shots"
+    oid = "9" * 32
+    (shots / oid).mkdir(parents=True)
+    for k in range(14):
+        rgba = np.zeros((40, 40, 4), np.uint8)
+        rgba[5:30, 5 + k:25 + k] = (15 * k, 200, 90, 255)
+        Image.fromarray(rgba, "RGBA").save(shots / oid / f"{oid}-{k}.png")
+    summary = run_extract(ExtractConfig(source=ViewSource(shots), encoder=tiny_spec(), store=str(tmp_path / "s.zarr"),
+                                        workers=1, progress=False, dtype="float32"))
+    assert summary.objects_encoded == 1
+    enc = load_encoder(tiny_spec())
+    white = Image.new("RGB", (40, 40), "white")
+    white.paste(Image.open(shots / oid / f"{oid}-6.png").convert("RGB"),
+                mask=Image.open(shots / oid / f"{oid}-6.png").getchannel("A"))
+    expected = enc.encode_images(enc.preprocess(white)[None])[0]
+    np.testing.assert_allclose(FeatureStore(tmp_path / "s.zarr").group().read_images([oid])[0, 0], expected,
+                               atol=1e-5)
