@@ -28,7 +28,7 @@ N_VIEWS = 14
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")  # preference order for one id
 ELEVATION_DEG = 25.0
 YFOV = np.pi / 4.5  # 40 degrees
-DISTANCE = float(0.8 / np.tan(YFOV / 2))  # the frame is 1.6 wide at the centre: a unit box fits at any azimuth
+DISTANCE = float(0.95 / np.tan(YFOV / 2))  # the closest camera at which a unit cube fits every view
 FAILURES_FILE = "render_failures.json"
 PNG_TAIL = b"IEND\xaeB`\x82"
 
@@ -170,13 +170,42 @@ def camera_poses() -> list[np.ndarray]:
     return poses
 
 
+def stable_program_cache() -> Any:
+    """A pyrender shader cache keyed by shaders and defines only, not by the GL context object.
+
+    pyrender keys compiled shaders by ``OpenGL.contextdata.getContext()``; with PyOpenGL >= 3.1.9 on
+    OSMesa that returns a new pointer object on every call, so every frame recompiled its shaders and
+    leaked about 3 MB (40 MB an object). One renderer owns one context, so the context adds nothing.
+    """
+    from pyrender.shader_program import ShaderProgramCache
+
+    class StableProgramCache(ShaderProgramCache):
+        def __init__(self) -> None:
+            super().__init__()
+            self._stable: dict[tuple, Any] = {}
+
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+            key = (vertex_shader, fragment_shader, geometry_shader, tuple(sorted((defines or {}).items())))
+            if key not in self._stable:
+                self._stable[key] = super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+            return self._stable[key]
+
+        def clear(self) -> None:
+            super().clear()
+            self._stable = {}
+
+    return StableProgramCache()
+
+
 def get_renderer(size: int) -> Any:
     """One offscreen renderer per process and size: creating a GL context costs far more than a view."""
     if size not in _RENDERERS:
         configure_backend("auto")
         import pyrender
 
-        _RENDERERS[size] = pyrender.OffscreenRenderer(size, size)
+        renderer = pyrender.OffscreenRenderer(size, size)
+        renderer._renderer._program_cache = stable_program_cache()  # see stable_program_cache
+        _RENDERERS[size] = renderer
     return _RENDERERS[size]
 
 

@@ -11,7 +11,15 @@ import trimesh
 from PIL import Image
 from typer.testing import CliRunner
 
-from snare_features.render import N_VIEWS, is_complete, iter_meshes, render_meshes, render_views, view_paths
+from snare_features.render import (
+    N_VIEWS,
+    get_renderer,
+    is_complete,
+    iter_meshes,
+    render_meshes,
+    render_views,
+    view_paths,
+)
 
 SIZE = 64
 
@@ -53,6 +61,21 @@ def test_views_nonblank_differ_across_azimuths_and_repeat_exactly() -> None:
         assert np.abs(a.astype(int) - b.astype(int)).sum() > 0
     again = render_views(mug(), SIZE)
     assert all(np.array_equal(a, b) for a, b in zip(views, again, strict=True))
+
+
+def test_shaders_compile_once_per_renderer() -> None:
+    """Regression: pyrender keyed shaders by a context object PyOpenGL re-creates per call (3 MB a frame)."""
+    render_views(mug(), SIZE)
+    cache = get_renderer(SIZE)._renderer._program_cache
+    compiled = len(cache._program_cache)
+    render_views(mug(), SIZE)
+    assert len(cache._program_cache) == compiled
+
+
+def test_a_unit_cube_fits_every_view() -> None:
+    for view in render_views(coloured(trimesh.creation.box(), (200, 0, 0, 255)), SIZE):
+        border = np.concatenate([view[0], view[-1], view[:, 0], view[:, -1]])
+        assert (border == 255).all()
 
 
 def test_one_sided_part_is_visible_in_some_ring_views_only() -> None:
