@@ -30,8 +30,9 @@ def render(
 ) -> None:
     """Render meshes into 14 ShapeNetSem-style views each (6 axis views, then 8 around at 45 degrees).
 
-    Objects whose 14 PNGs are complete are skipped, so an interrupted run resumes. Files that fail to
-    load are named at the end and in <out>/render_failures.json; the exit code is 1 if any failed.
+    Objects whose 14 PNGs are complete are skipped, so an interrupted run resumes.
+
+    Files that fail to load are named at the end and in <out>/render_failures.json; exit code 1 then.
 
     Examples:
 
@@ -60,9 +61,11 @@ def synth(
 ) -> None:
     """Write a procedural SNARE benchmark: parametric objects, adversarial pairs, visual and blind descriptions.
 
-    Annotation files follow SNARE's schema (folds/{train,val,test}.json; test labels in
-    folds/test_answers.json); val and test objects never appear in train and one category is unseen in
-    training. Rendering is incremental, so a rerun only renders what is missing.
+    Annotations follow SNARE's schema: folds/{train,val,test}.json, test labels in folds/test_answers.json.
+
+    Val and test objects never appear in train; at least one category is unseen in training.
+
+    Rendering is incremental: a rerun renders only what is missing.
 
     Examples:
 

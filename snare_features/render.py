@@ -134,7 +134,7 @@ def normalise(meshes: list[trimesh.Trimesh]) -> list[trimesh.Trimesh]:
     hi = np.max([m.bounds[1] for m in meshes], axis=0)
     extent = float(np.max(hi - lo))
     if not np.isfinite(extent) or extent <= 0:
-        raise MeshLoadError("the mesh has a degenerate bounding box")
+        raise MeshLoadError("degenerate bounding box (all vertices at one point, or not finite)")
     out = []
     for m in meshes:
         m = m.copy()
@@ -268,17 +268,29 @@ def write_png(image: np.ndarray, path: Path) -> None:
 
 
 def render_one(
-    mesh_path: Path, out: Path, size: int = 224, force: bool = False, object_id: str | None = None
+    mesh_path: Path,
+    out: Path,
+    size: int = 224,
+    force: bool = False,
+    object_id: str | None = None,
+    backend: str = "auto",
 ) -> RenderResult:
-    """Render one mesh file to ``<out>/<id>/<id>-<k>.png`` unless complete; never raises on a bad mesh."""
+    """Render one mesh file to ``<out>/<id>/<id>-<k>.png`` unless complete; a bad mesh becomes a result.
+
+    Anything that goes wrong with this one file (loading, or pyrender refusing its materials) is
+    reported with the file's path, so a batch or a cluster map carries on with the other objects.
+    """
+    configure_backend(backend)
     mesh_path, out = Path(mesh_path), Path(out)
     object_id = object_id or mesh_path.stem
     if not force and is_complete(out, object_id):
         return RenderResult(object_id, str(mesh_path), "skipped")
     try:
         views = render_views(load_mesh(mesh_path), size)
-    except MeshLoadError as exc:
-        return RenderResult(object_id, str(mesh_path), "failed", str(exc))
+    except Exception as exc:  # one bad file must not stop the batch
+        error = str(exc) if isinstance(exc, MeshLoadError) else f"{type(exc).__name__}: {exc}"
+        error = error if error.startswith(str(mesh_path)) else f"{mesh_path}: {error}"
+        return RenderResult(object_id, str(mesh_path), "failed", error)
     (out / object_id).mkdir(parents=True, exist_ok=True)
     for image, path in zip(views, view_paths(out, object_id), strict=True):
         write_png(image, path)
@@ -306,7 +318,7 @@ def render_meshes(
     report = RenderReport()
     items = list(iter_meshes(Path(meshes)))
     for object_id, path in tqdm(items, desc="render", unit="obj", disable=not progress):
-        report.add(render_one(path, out, size=size, force=force, object_id=object_id))
+        report.add(render_one(path, out, size=size, force=force, object_id=object_id, backend=backend))
     tmp = out / f".{FAILURES_FILE}.tmp"
     tmp.write_text(json.dumps(report.failed, indent=1) + "\n")
     os.replace(tmp, out / FAILURES_FILE)

@@ -121,12 +121,14 @@ def test_broken_mesh_is_named_and_others_still_render(tmp_path: Path) -> None:
     write_formats(meshes)
     (meshes / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
     (meshes / "empty.obj").write_text("# no faces here\n")
+    (meshes / "point.obj").write_text("v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n")
     out = tmp_path / "shots"
     report = render_meshes(meshes, out, size=SIZE, progress=False)
     assert sorted(report.rendered) == ["cone", "sphere", "textured"]
     failed = {f["id"]: f for f in report.failed}
-    assert sorted(failed) == ["broken", "empty"]
-    assert "broken.glb" in failed["broken"]["error"] and "empty.obj" in failed["empty"]["error"]
+    assert sorted(failed) == ["broken", "empty", "point"]
+    for object_id, name in (("broken", "broken.glb"), ("empty", "empty.obj"), ("point", "point.obj")):
+        assert name in failed[object_id]["error"]
     assert json.loads((out / "render_failures.json").read_text()) == report.failed
     assert not (out / "broken").exists()
 
