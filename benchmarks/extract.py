@@ -1,0 +1,290 @@
+"""Extraction and storage benchmark: prints a table (not a test).
+
+  (a) encoder alone on preprocessed tensors, per batch size: the ceiling
+  (b) the full pipeline, PNG files -> store (`run_extract`), workers 1 and 2, same batch sizes
+  (c) a per-image loop like SNARE's own extraction script (open, preprocess, encode_image on a batch
+      of 1, features into a JSON-able dict), in fp32 as theirs and in bf16 to separate the effects
+  storage: image-feature bytes per object in the store vs float32 raw vs SNARE's json.gz, and the
+      time to load all image features (store `read_images` vs `json.load(gzip.open(...))` + stack)
+
+ViT-B-32 with random weights (`pretrained="none"`: no downloads here), bf16 autocast on CPU.
+Run: `python benchmarks/extract.py [--quick]` (full ~6 min on 2 cores, --quick ~2 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from snare_features.encoders import Encoder, EncoderSpec, load_encoder  # noqa: E402
+from snare_features.extract import ExtractConfig, decode_object, run_extract  # noqa: E402
+from snare_features.sources import DEFAULT_VIEWS, ViewSource  # noqa: E402
+from snare_features.store import FeatureStore, unit_rows_for  # noqa: E402
+
+SPEC = EncoderSpec("ViT-B-32", "none", device="cpu", precision="bf16")
+
+
+# -- inputs -----------------------------------------------------------------------------------------
+def render_like(seed: int, view: int, size: int = 512) -> Image.Image:
+    """A ShapeNetSem-like screenshot: a shaded, lightly textured object on a transparent background.
+    (PNG decode cost depends on content: flat colour or noise would both mislead.)"""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size - 0.5
+    angle = np.deg2rad(45 * view + rng.uniform(0, 30))
+    c, s = np.cos(angle), np.sin(angle)
+    u, v = c * xx + s * yy, -s * xx + c * yy
+    a, b = rng.uniform(0.18, 0.32, 2)
+    body = (u / a) ** 2 + (v / b) ** 2 <= 1.0  # ellipsoid body
+    leg_w = rng.uniform(0.03, 0.06)
+    legs = (np.abs(np.abs(u) - a * 0.6) < leg_w) & (v > 0) & (v < b + 0.15)  # two legs / a stand
+    top = (np.abs(u) < a * 0.9) & (np.abs(v + b * 0.9) < 0.04)  # a flat top
+    mask = body | legs | top
+    shade = np.clip(0.55 + 0.45 * (-(u * 0.8 + v * 0.6) / max(a, b)), 0.15, 1.0)  # light from the top-left
+    stripes = 0.06 * np.sin(40 * u + 7 * v) * (rng.uniform() > 0.4)  # some models are textured
+    base = rng.uniform(60, 230, 3)
+    rgb = np.clip((shade + stripes)[..., None] * base[None, None, :], 0, 255)
+    alpha = mask.astype(np.float32) * 255
+    # anti-aliased edge, as a renderer gives: soften the mask border
+    edge = np.zeros_like(alpha)
+    edge[1:-1, 1:-1] = (alpha[:-2, 1:-1] + alpha[2:, 1:-1] + alpha[1:-1, :-2] + alpha[1:-1, 2:] + alpha[1:-1, 1:-1]) / 5
+    out = np.dstack([rgb * mask[..., None], edge]).astype(np.uint8)
+    return Image.fromarray(out, "RGBA")
+
+
+def make_screenshots(root: Path, n_objects: int) -> list[str]:
+    """ShapeNetSem layout `<root>/<id>/<id>-<k>.png`, k = 0..13 (reused across runs)."""
+    ids = [f"{i:08x}{'ab' * 12}" for i in range(n_objects)]
+    for n, oid in enumerate(ids):
+        folder = root / oid
+        if (folder / f"{oid}-13.png").exists():
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        for k in range(14):
+            render_like(n, k).save(folder / f"{oid}-{k}.png")
+    return ids
+
+
+# -- measurements -------------------------------------------------------------------------------------
+class Meter:
+    """Wall time, and how many cores OTHER processes kept busy meanwhile (from /proc/stat minus our own
+    process tree's CPU time): on a shared machine a number taken under load is not comparable."""
+
+    def __enter__(self) -> Meter:
+        self._t, self._busy, self._mine = time.perf_counter(), _machine_busy(), _own_cpu()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.seconds = time.perf_counter() - self._t
+        others = (_machine_busy() - self._busy) - (_own_cpu() - self._mine)
+        self.others = max(0.0, others / self.seconds) if self.seconds else 0.0
+
+
+def _machine_busy() -> float:
+    """CPU-seconds all processes have used since boot (Linux); 0 elsewhere."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except OSError:
+        return 0.0
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu() -> float:
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def bench_encoder(encoder: Encoder, images: torch.Tensor, batch: int, n_images: int) -> tuple[float, float]:
+    """images/s of encode_images alone (one warm-up batch first), and others' load meanwhile."""
+    encoder.encode_images(images[:batch])
+    done = 0
+    with Meter() as m:
+        while done < n_images:
+            idx = torch.arange(done, done + batch) % len(images)
+            encoder.encode_images(images[idx])
+            done += batch
+    return done / m.seconds, m.others
+
+
+def bench_pipeline(encoder: Encoder, shots: Path, ids: list[str], batch: int, workers: int,
+                   tmp: Path) -> tuple[float, float]:
+    """images/s of run_extract from PNG files to a fresh store (the encoder is already loaded)."""
+    src = tmp / f"shots-{len(ids)}"
+    if not src.exists():  # a root holding just these objects
+        src.mkdir()
+        for oid in ids:
+            (src / oid).symlink_to(shots / oid)
+    store = tmp / f"pipe-{workers}-{batch}-{len(ids)}.zarr"
+    shutil.rmtree(store, ignore_errors=True)
+    cfg = ExtractConfig(source=ViewSource(src), encoder=SPEC, store=str(store), batch_size=batch, workers=workers,
+                        progress=False)
+    with Meter() as m:
+        summary = run_extract(cfg, encoder)
+    assert summary.images == len(ids) * len(DEFAULT_VIEWS), summary
+    shutil.rmtree(store, ignore_errors=True)
+    return summary.images / m.seconds, m.others
+
+
+def bench_snare_loop(encoder: Encoder, shots: Path, ids: list[str], bf16: bool) -> tuple[float, float]:
+    """SNARE's script's shape: per image open -> preprocess -> encode_image(batch of 1) -> list in a dict."""
+    model, preprocess = encoder.model, encoder.preprocess
+    feats: dict[str, list[float]] = {}
+    n = 0
+    with Meter() as m, torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        for oid in ids:
+            for k in DEFAULT_VIEWS:
+                img = preprocess(Image.open(shots / oid / f"{oid}-{k}.png")).unsqueeze(0)
+                feats[f"{oid}-{k}"] = model.encode_image(img).float()[0].numpy().tolist()
+                n += 1
+    return n / m.seconds, m.others
+
+
+def bench_storage(tmp: Path, n_objects: int, dtype: str = "float16") -> dict[str, float]:
+    """Bytes per object and full-load time: store (written via the store API) vs SNARE json.gz."""
+    rng = np.random.default_rng(0)
+    views, dim = len(DEFAULT_VIEWS), 512
+    feats = (rng.normal(size=(n_objects, views, dim)) * 0.3).astype(dtype)  # as stored
+    ids = [f"{i:032x}" for i in range(n_objects)]
+    url = tmp / "storage.zarr"
+    shutil.rmtree(url, ignore_errors=True)
+    store = FeatureStore(url, writable=True)
+    units = {"object": unit_rows_for(views * dim * np.dtype(dtype).itemsize), "text": 64}
+    attrs = {"views": list(DEFAULT_VIEWS), "n_views": views, "image_dim": dim, "text_width": 8, "embed_dim": dim,
+             "max_tokens": 4, "dtype": dtype, "object_unit_rows": units["object"], "text_unit_rows": units["text"]}
+    group = store.create_group("bench", attrs, (views, dim), (4, 8, dim), dtype, units)
+    with store.lock("bench"):
+        plans, _ = group.plan("object", ids)
+        row = {oid: i for i, oid in enumerate(ids)}
+        for p in plans:
+            group.write_objects(p, feats[[row[i] for i in p.ids]], {})
+    image_dir = url / "bench" / "image"
+    store_bytes = sum(f.stat().st_size for f in image_dir.rglob("*") if f.is_file())
+    allocated = group.n_allocated("object")
+
+    json_path = tmp / "frames.json.gz"  # SNARE's format, the same (stored) values, the 8 views used
+    with gzip.open(json_path, "wt") as f:
+        json.dump({f"{oid}-{k}": feats[i, j].astype(np.float32).tolist()
+                   for i, oid in enumerate(ids) for j, k in enumerate(DEFAULT_VIEWS)}, f)
+    json_bytes = json_path.stat().st_size
+
+    def load_store() -> np.ndarray:
+        g = FeatureStore(url).group("bench")  # a fresh reader, as a training run opens it
+        return g.read_images(g.object_ids())
+
+    def load_json() -> np.ndarray:
+        with gzip.open(json_path, "rt") as f:
+            data = json.load(f)
+        return np.stack([np.stack([np.asarray(data[f"{oid}-{k}"], np.float32) for k in DEFAULT_VIEWS])
+                         for oid in ids])
+
+    t_store = min(_timed(load_store) for _ in range(3))
+    t_json = _timed(load_json)
+    assert np.array_equal(load_store(), feats)
+    return {"objects": n_objects, "allocated_rows": allocated, "store_bytes_per_object": store_bytes / n_objects,
+            "float32_bytes_per_object": views * dim * 4, "json_gz_bytes_per_object": json_bytes / n_objects,
+            "t_store": t_store, "t_json": t_json}
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+# -- main -------------------------------------------------------------------------------------------------
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smaller run (~2 min)")
+    parser.add_argument("--workdir", type=Path, default=None, help="keep generated PNGs here between runs")
+    parser.add_argument("--batches", default=None, help="batch sizes, e.g. 16,32,64,128")
+    args = parser.parse_args()
+    quick = args.quick
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else ([32, 64] if quick else [16, 32, 64, 128])
+    n_pipe = 12 if quick else 40
+    n_loop = 4 if quick else 12
+    n_store = 500 if quick else 2000
+    n_enc = 128 if quick else 256
+    tmp = Path(tempfile.mkdtemp(prefix="snare-bench-"))
+    work = args.workdir or tmp
+    started = time.perf_counter()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores; model {SPEC.model} "
+          f"pretrained={SPEC.pretrained} precision={SPEC.precision}", flush=True)
+    shots = work / "screenshots"
+    ids = make_screenshots(shots, n_pipe)
+    png_kb = np.mean([p.stat().st_size for p in (shots / ids[0]).glob("*.png")]) / 1024
+    print(f"{len(ids)} objects x 14 views of 512x512 RGBA PNG (mean {png_kb:.0f} KiB) under {shots}", flush=True)
+
+    encoder = load_encoder(SPEC)
+    _ = encoder.weights_hash  # computed once here, not inside the first timed run
+    source = ViewSource(shots)
+    images = torch.cat([decode_object(source, oid, encoder.preprocess) for oid in ids[: max(1, 128 // 8)]])
+
+    rows: list[tuple[str, str, tuple[float, float]]] = []
+    enc: dict[int, float] = {}
+    pipe: dict[tuple[int, int], float] = {}
+    for b in batches:  # interleaved, so that (a) and (b) of one batch size see similar machine load
+        r = bench_encoder(encoder, images, b, max(n_enc, 2 * b))
+        enc[b] = r[0]
+        rows.append(("(a) encoder alone, bf16", f"batch {b}", r))
+        for workers in (1, 2):
+            r = bench_pipeline(encoder, shots, ids, b, workers, tmp)
+            pipe[workers, b] = r[0]
+            rows.append((f"(b) run_extract PNG->store, workers={workers}", f"batch {b}", r))
+        print(f"  batch {b} done {time.perf_counter() - started:.0f}s", flush=True)
+    best_b = max(enc, key=enc.get)
+
+    r32 = bench_snare_loop(encoder, shots, ids[:n_loop], bf16=False)
+    r16 = bench_snare_loop(encoder, shots, ids[:n_loop], bf16=True)
+    loop32, loop16 = r32[0], r16[0]
+    rows.append(("(c) SNARE-style per-image loop, fp32", "batch 1", r32))
+    rows.append(("(c) SNARE-style per-image loop, bf16", "batch 1", r16))
+    print(f"  (c) done {time.perf_counter() - started:.0f}s", flush=True)
+
+    st = bench_storage(tmp, n_store)
+    best_pipe_key = max(pipe, key=pipe.get)
+    best_pipe = pipe[best_pipe_key]
+
+    print("\n| measurement | setting | images/s | other processes' load (cores) |\n|---|---|---:|---:|")
+    for what, setting, (r, others) in rows:
+        print(f"| {what} | {setting} | {r:.1f} | {others:.2f} |")
+    print("\n| ratio | value | target |\n|---|---:|---:|")
+    print(f"| (b)/(a): best pipeline (workers={best_pipe_key[0]}, batch {best_pipe_key[1]}) / best encoder "
+          f"(batch {best_b}) | {best_pipe / enc[best_b]:.2f} | >= 0.8 |")
+    for workers in (1, 2):
+        print(f"| (b)/(a) same batch {best_b}, workers={workers} | {pipe[workers, best_b] / enc[best_b]:.2f} | |")
+    print(f"| (b)/(c): best pipeline / SNARE loop fp32 | {best_pipe / loop32:.1f} | >= 4 |")
+    print(f"| (b)/(c): best pipeline / SNARE loop bf16 (pipeline effect alone) | {best_pipe / loop16:.1f} | |")
+    print(f"| (c) bf16 / fp32 (precision effect alone) | {loop16 / loop32:.1f} | |")
+    print(f"\nstorage, {st['objects']} objects x 8 views x 512 (random features, float16; "
+          f"{st['allocated_rows']} rows allocated in whole units):")
+    print("| format | bytes/object | vs store |\n|---|---:|---:|")
+    sb = st["store_bytes_per_object"]
+    print(f"| store (zarr, float16, blosc zstd) | {sb:.0f} | 1.00 |")
+    f32 = st["float32_bytes_per_object"]
+    print(f"| float32 uncompressed | {f32:.0f} | {f32 / sb:.2f} |")
+    print(f"| SNARE json.gz (same values, 8 views) | {st['json_gz_bytes_per_object']:.0f} | "
+          f"{st['json_gz_bytes_per_object'] / sb:.2f} |")
+    print("\n| load all image features | seconds | speed-up |\n|---|---:|---:|")
+    print(f"| store read_images(all ids), fresh reader | {st['t_store']:.3f} | {st['t_json'] / st['t_store']:.0f}x |")
+    print(f"| json.load(gzip.open) + stack | {st['t_json']:.3f} | 1x (target store >= 50x) |")
+    print(f"\ntotal {time.perf_counter() - started:.0f}s")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
