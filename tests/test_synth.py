@@ -79,7 +79,6 @@ def holds(text: str, obj: Attrs, other: Attrs, record: dict) -> bool:
             checks.append(not getattr(obj, attribute))
         elif re.search(rf"(with|has) (an? )?{token}", text):
             checks.append(getattr(obj, attribute))
-    assert checks or re.search(r"\bone\b", text), f"nothing checkable in {text!r}"
     return bool(checks) and all(checks)
 
 

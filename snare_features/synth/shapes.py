@@ -167,9 +167,9 @@ def lamp(a: Attrs) -> list[Part]:
     if len(xs) > 1:
         parts.append(Part("pole", rod((xs[0], 0, h), (xs[-1], 0, h), 0.02)))
     for x in xs:
-        parts.append(Part("bulb", ball(0.06, (x, 0, h + 0.05)), True))
+        parts.append(Part("bulb", ball(0.15 * w, (x, 0, h + 0.05)), True))
         if a.part:
-            parts.append(Part("shade", lathe([(w / 2, h - 0.05), (w / 4, h + 0.2)]).apply_translation((x, 0, 0))))
+            parts.append(Part("shade", lathe([(w / 2, h - 0.1), (w / 4, h + 0.25)]).apply_translation((x, 0, 0))))
     if a.side:  # a switch box on the thick base
         parts.append(Part(SIDE, box((0.14, 0.12, 0.12), (base_r + 0.03, 0, 0.13)), True))
     return parts
@@ -300,7 +300,7 @@ CATEGORIES: dict[str, Category] = {c.name: c for c in (
              (1, 3, 5), ("armrests", "armrests"), ("a lever", "lever"), chair),
     Category("table", ("table", "desk table", "dining table"), (0.5, 0.8), (0.9, 1.3), ("leg", "legs"),
              (1, 4, 6), ("a lower shelf", "lower shelf"), ("a drawer", "drawer"), table),
-    Category("lamp", ("lamp", "table lamp", "desk lamp"), (0.8, 1.1), (0.25, 0.4), ("bulb", "bulbs"), (1, 3),
+    Category("lamp", ("lamp", "table lamp", "desk lamp"), (0.65, 0.9), (0.35, 0.55), ("bulb", "bulbs"), (1, 3),
              ("a shade", "shade"), ("a switch box", "switch box"), lamp),
     Category("bottle", ("bottle", "flask", "jug"), (1.0, 1.5), (0.4, 0.65), ("ridge", "ridges"), (1, 3),
              ("a cap", "cap"), ("a handle", "handle"), bottle),
