@@ -1,8 +1,9 @@
 """Render meshes into ShapeNetSem-style screenshots: ``<out>/<id>/<id>-<k>.png`` for k = 0..13.
 
-Views 0..5 look along the axes (top, bottom, front, back, left, right); views 6..13 circle the object
-at 45-degree azimuth steps and a fixed elevation, the 8 views SNARE and MAGiC use. Meshes are Y-up
-(the OBJ / glTF convention); each is centred and scaled so the longest side of its bounding box is 1.
+Views 0..5 look along the axes, the camera on +Y, -Y, +Z, -Z, -X, +X (top, bottom, front, back, left,
+right); views 6..13 circle the object at 45-degree azimuth steps and 25 degrees elevation, the 8 views
+SNARE and MAGiC use: view 6 from the front (+Z), view 8 from +X, view 12 from -X. Meshes are Y-up (the
+OBJ / glTF convention); each is centred and scaled so the longest side of its bounding box is 1.
 
 ``render_one`` is a pure per-object function (picklable arguments, one offscreen renderer cached per
 process and size), so a later issue can map it over a cluster; ``render_meshes`` is the serial loop.

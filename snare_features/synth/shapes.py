@@ -73,6 +73,7 @@ class Category:
 
 
 def box(size: tuple[float, float, float], center: tuple[float, float, float]) -> trimesh.Trimesh:
+    """An axis-aligned box of the given extents centred at ``center``."""
     return trimesh.creation.box(extents=size, transform=translation_matrix(center))
 
 
@@ -84,10 +85,12 @@ def disc(radius: float, height: float, x: float = 0.0, y: float = 0.0, z: float 
 
 
 def rod(start: tuple[float, float, float], end: tuple[float, float, float], radius: float) -> trimesh.Trimesh:
+    """A thin cylinder between two points (poles, rails, stems)."""
     return trimesh.creation.cylinder(radius=radius, segment=np.array([start, end]), sections=10)
 
 
 def ball(radius: float, center: tuple[float, float, float]) -> trimesh.Trimesh:
+    """A coarse sphere (knobs, bulbs, flowers)."""
     return trimesh.creation.icosphere(subdivisions=1, radius=radius).apply_translation(center)
 
 
