@@ -13,7 +13,7 @@ import trimesh
 from typer.testing import CliRunner
 
 from snare_features.render import is_complete, render_views
-from snare_features.sources import load_annotations
+from snare_features.sources import ViewSource, load_annotations, load_rgb
 from snare_features.synth import synthesize
 from snare_features.synth.folds import make_benchmark
 from snare_features.synth.language import COLOUR_WORDS
@@ -103,6 +103,10 @@ def test_files_follow_the_snare_schema_and_layout(bench: Path) -> None:
         assert is_complete(bench / "screenshots", object_id)
     used = {o for s in ("train", "val", "test") for e in labelled(bench, s) for o in e["objects"]}
     assert used == set(objects)
+    views = ViewSource(bench / "screenshots")  # the loader the feature extraction uses
+    assert views.object_ids() == sorted(objects)
+    views.check_objects(sorted(used))
+    assert all(load_rgb(p).size == (32, 32) for p in views.view_paths(sorted(objects)[0]))
 
 
 def test_every_description_is_true_of_the_target_and_false_of_the_distractor(bench: Path) -> None:

@@ -340,8 +340,8 @@ def build_parts(attrs: Attrs) -> list[Part]:
 def build_mesh(attrs: Attrs, colours: dict[str, tuple[int, int, int, int]] | None = None) -> trimesh.Trimesh:
     """One Y-up mesh with per-face colours; ``colours`` overrides the colour of parts by name (for tests)."""
     meshes = []
-    for part in build_parts(attrs):
-        mesh = part.mesh.copy()
+    for part in build_parts(attrs):  # freshly built, so colour in place
+        mesh = part.mesh
         override = (colours or {}).get(part.name)
         mesh.visual.face_colors = override if override is not None else shade(attrs.colour, part.accent)
         meshes.append(mesh)
