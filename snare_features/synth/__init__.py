@@ -13,6 +13,8 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from tqdm import tqdm
+
 from snare_features.synth.folds import SynthObject, make_benchmark
 from snare_features.synth.shapes import CATEGORIES, build_mesh
 
@@ -72,7 +74,7 @@ def synthesize(
     check_meshes_folder(meshes, {o.object_id for o in objects})
     meshes.mkdir(parents=True, exist_ok=True)
     (out / "folds").mkdir(exist_ok=True)
-    for obj in objects:
+    for obj in tqdm(objects, desc="meshes", unit="obj", disable=not progress):
         write_atomic(meshes / f"{obj.object_id}.ply", build_mesh(obj.attrs).export(file_type="ply"))
     dump_json(out / "objects.json", {o.object_id: object_record(o) for o in objects})
     for split in ("train", "val"):

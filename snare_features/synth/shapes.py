@@ -139,8 +139,8 @@ def chair(a: Attrs) -> list[Part]:
             parts += [Part("arm", box((0.06, d, 0.04), (x, 0, seat + 0.25))),
                       Part("arm", box((0.04, 0.04, 0.25), (x, -d / 2 + 0.03, seat + 0.125)))]
     if a.side:  # a height lever under the seat; the seat hides it from the other side
-        parts += [Part(SIDE, rod((w / 2 - 0.12, 0, seat - 0.05), (w / 2 + 0.1, -0.06, seat - 0.05), 0.02), True),
-                  Part(SIDE, ball(0.05, (w / 2 + 0.1, -0.06, seat - 0.05)), True)]
+        parts += [Part(SIDE, rod((w / 2 - 0.12, 0, seat - 0.06), (w / 2 + 0.1, -0.06, seat - 0.06), 0.025), True),
+                  Part(SIDE, ball(0.065, (w / 2 + 0.1, -0.06, seat - 0.06)), True)]
     return parts
 
 
