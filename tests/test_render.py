@@ -169,6 +169,8 @@ def test_render_cli(tmp_path: Path) -> None:
     one = ["render", str(meshes / "cone.ply"), "--out", str(out), "--size", str(SIZE)]
     result = CliRunner().invoke(app, one)
     assert result.exit_code == 0 and "skipped 1" in result.output
+    result = CliRunner().invoke(app, [*one, "--backend", "vulkan"])
+    assert result.exit_code == 2 and "osmesa" in result.output
 
 
 def test_unknown_backend_is_refused(tmp_path: Path) -> None:
