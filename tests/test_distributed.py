@@ -1,0 +1,308 @@
+"""Extraction on a real dask LocalCluster (worker processes, no mocks) must give the sequential store, bit for bit,
+also when a worker is killed mid-task or the whole cluster dies and the run is resumed."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import psutil
+import pytest
+import torch
+from PIL import Image
+
+from snare_features import distributed as dist
+from snare_features.encoders import Encoder, EncoderSpec
+from snare_features.errors import BadInputError, StoreError
+from snare_features.extract import ExtractConfig, ExtractSummary, encode_object_units, open_encoder_group, run_extract
+from snare_features.sources import ViewSource
+from snare_features.store import FeatureStore
+
+pytestmark = pytest.mark.timeout(180)
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = EncoderSpec(model=str(ROOT / "tests/data/tiny-clip.json"), pretrained="none", device="cpu")
+N_OBJECTS = 40
+UNITS = {"object": 8, "text": 16}
+FIFO_OBJECT, FIFO_UNIT = "obj035", 4  # plan order is first-seen order: obj032..obj039 form the last unit
+
+
+# -- fixtures ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """40 objects x 14 random RGBA 48x48 views (ShapeNetSem layout) and 40 annotations over them."""
+    root = tmp_path_factory.mktemp("snare")
+    views = root / "views"
+    rng = np.random.default_rng(0)
+    ids = [f"obj{i:03d}" for i in range(N_OBJECTS)]
+    for oid in ids:
+        (views / oid).mkdir(parents=True)
+        for k in range(14):
+            pixels = rng.integers(0, 256, (48, 48, 4), dtype=np.uint8)
+            Image.fromarray(pixels, "RGBA").save(views / oid / f"{oid}-{k}.png")
+    colours = ("red", "blue", "green")
+    ann = [{"annotation": f"a small {colours[i % 3]} thing number {i}", "ans": 0, "visual": True,
+            "objects": [ids[i], ids[(i + 1) % N_OBJECTS]]} for i in range(N_OBJECTS)]
+    (root / "ann.json").write_text(json.dumps(ann))
+    return views, root / "ann.json"
+
+
+def config(data: tuple[Path, Path], store: str | Path, views: Path | None = None, **kw: Any) -> ExtractConfig:
+    return ExtractConfig(source=ViewSource(views or data[0]), annotations=[data[1]], encoder=SPEC, store=str(store),
+                         workers=0, unit_rows=UNITS, progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(data: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[str, ExtractSummary]:
+    store = tmp_path_factory.mktemp("ref") / "features.zarr"
+    return str(store), run_extract(config(data, store))
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[Any]:
+    """A real LocalCluster of 2 worker processes, encoders preloaded, shared by the fault tests."""
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0") as local, \
+            Client(local) as client:
+        client.run(dist.worker_encoder, SPEC)
+        yield client
+
+
+@pytest.fixture
+def fifo_views(data: tuple[Path, Path], tmp_path: Path) -> Iterator[tuple[Path, Path, bytes]]:
+    """A copy of the views where one view of the last unit is a named pipe: a task reading it blocks (really, in the
+    worker's decode thread) until the test writes the PNG's bytes into it, so faults land mid-task every time."""
+    views = tmp_path / "views"
+    shutil.copytree(data[0], views)
+    path = views / FIFO_OBJECT / f"{FIFO_OBJECT}-6.png"
+    png = path.read_bytes()
+    path.unlink()
+    os.mkfifo(path)
+    yield views, path, png
+    feed_nonblocking(path, png)  # release any reader still waiting (a failed test must not hang a worker)
+
+
+def feed(path: Path, png: bytes) -> None:
+    with open(path, "wb") as f:  # blocks until a reader opens the pipe
+        f.write(png)
+
+
+def feed_nonblocking(path: Path, png: bytes) -> None:
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+    except OSError:
+        return  # no reader
+    with os.fdopen(fd, "wb") as f:
+        f.write(png)
+
+
+# -- helpers -------------------------------------------------------------------------------------------
+def snapshot(url: str) -> dict[str, Any]:
+    """Every array (raw bytes, shape, dtype), the group attrs and every marker (minus its timestamp)."""
+    store = FeatureStore(url)
+    group = store.group()
+    out: dict[str, Any] = {"key": group.key, "complete": group.complete()}
+    for name in ("object_id", "image", "text", "text_tokens", "text_length", "text_token_id", "text_pooled"):
+        arr = group.array(name)[:]
+        out[name] = (arr.shape, str(arr.dtype), arr.tolist() if arr.dtype.kind in "OTU" else arr.tobytes())
+    out["attrs"] = {k: v for k, v in group.attrs.items() if k != "created"}
+    for kind in ("object", "text"):
+        paths = sorted(store.fs.glob(f"{store.root}/_units/{group.key}/{kind}/*.json"))
+        out[f"markers/{kind}"] = {p.rsplit("/", 1)[1]: {k: v for k, v in json.loads(store.fs.cat_file(p)).items()
+                                                          if k != "written"} for p in paths}
+    out["locks"] = store.fs.glob(f"{store.root}/_locks/*.lock")
+    return out
+
+
+def assert_same_store(url: str, reference: str) -> None:
+    got, want = snapshot(url), snapshot(reference)
+    assert got["complete"] and want["complete"]
+    assert got["locks"] == [] and want["locks"] == []
+    for name in want:
+        if name != "locks":
+            assert got[name] == want[name], f"{name} differs from the sequential store"
+
+
+def counts(summary: ExtractSummary) -> dict[str, Any]:
+    return {k: v for k, v in summary.as_dict().items() if k not in ("seconds", "images_per_s", "store")}
+
+
+def wait_for(check: Callable[[], Any], timeout: float = 60.0, what: str = "") -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def worker_running_unit(client: Any, unit: int) -> str | None:
+    """Address of the worker now executing the object task that holds `unit`."""
+    running = client.run(lambda dask_worker: [str(ts.key) for ts in dask_worker.state.executing])
+    return next((addr for addr, keys in running.items() if any(f"snare-object-u{unit}-" in k for k in keys)), None)
+
+
+def markers(store: str, kind: str = "object") -> int:
+    return len(list(Path(store).glob(f"_units/*/{kind}/*.json")))
+
+
+# -- tests ---------------------------------------------------------------------------------------------
+def test_cluster_run_equals_sequential_bit_for_bit(data, reference, cluster, tmp_path):
+    store = f"file://{tmp_path}/features.zarr"  # an fsspec URL, shared by the worker processes
+    summary = dist.run_extract_dask(config(data, store), cluster.scheduler.address)
+    assert counts(summary) == counts(reference[1])
+    assert summary.images == N_OBJECTS * 8 and summary.texts_encoded == N_OBJECTS
+    assert_same_store(store, reference[0])
+
+
+def test_tasks_batch_exactly_like_the_sequential_runner(data, batch_size: int = 24):
+    """Forward passes of the tasks (one unit each, decoding in a thread) must be exactly the sequential
+    runner's (24 images = 3 objects: batches close inside units and at unit ends); in-process on memory://."""
+
+    class Recording(Encoder):
+        def encode_images(self, images: torch.Tensor) -> np.ndarray:
+            self.batches.append(len(images))
+            return super().encode_images(images)
+
+    encoder = Recording(SPEC)
+    ids = [f"obj{i:03d}" for i in range(3 * UNITS["object"])]
+    source = ViewSource(data[0])
+
+    def fresh(url: str):
+        group = open_encoder_group(config(data, url, batch_size=batch_size), encoder)
+        return group, group.plan("object", ids)[0]
+
+    encoder.batches = []
+    seq, plans = fresh(f"memory://seq-{batch_size}.zarr")
+    encode_object_units(encoder, seq, source, plans, batch_size, 0, False)
+    sequential_batches = encoder.batches
+    assert sequential_batches == [24, 24, 16] * 3  # 3 objects of 8 views, closed early at each unit's end
+
+    encoder.batches = []
+    group, plans = fresh(f"memory://dist-{batch_size}.zarr")
+    ref = dist.GroupRef(group.store.url, group.key, SPEC, source.views, "float16")
+    jobs = dist.object_jobs(ref, source, plans, batch_size, False)
+    assert [[p.unit for p in j.plans] for j in jobs] == [[0], [1], [2]]
+    dist._ENCODERS[SPEC] = encoder  # this process's worker cache: the recording encoder serves the tasks
+    try:
+        results = [dist.encode_object_job(job) for job in jobs]
+    finally:
+        dist._ENCODERS.pop(SPEC)
+    assert all(r.error is None for r in results)
+    assert encoder.batches == sequential_batches
+    assert group.array("image")[:].tobytes() == seq.array("image")[:].tobytes()
+    assert {u: (m.start, m.n) for u, m in group.units("object", refresh=True).items()} == \
+        {u: (m.start, m.n) for u, m in seq.units("object", refresh=True).items()}
+
+
+def test_memory_store_in_one_process_and_refused_on_a_cluster(data, reference):
+    summary = run_extract(config(data, "memory://one.zarr"))
+    assert counts(summary) == counts(reference[1])
+    assert_same_store("memory://one.zarr", reference[0])
+    with pytest.raises(BadInputError, match="memory:// stores live inside one process"):
+        dist.run_extract_dask(config(data, "memory://two.zarr"), "local:2")
+
+
+def test_worker_killed_mid_task_store_complete_and_identical(data, reference, cluster, fifo_views, tmp_path):
+    views, fifo, png = fifo_views
+    store = str(tmp_path / "features.zarr")
+    pids_before = set(cluster.run(os.getpid).values())
+    with ThreadPoolExecutor(2) as pool:
+        run = pool.submit(dist.run_extract_dask, config(data, store, views), cluster.scheduler.address)
+        victim = wait_for(lambda: worker_running_unit(cluster, FIFO_UNIT), what="the last unit's task to run")
+        pid = cluster.run(os.getpid)[victim]
+        os.kill(pid, signal.SIGKILL)  # mid-task: it is blocked reading one of its views
+        pool.submit(feed, fifo, png)  # the retry (on either worker) reads the view
+        summary = run.result(timeout=120)
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    assert pid in pids_before and pid not in cluster.run(os.getpid).values()
+    assert counts(summary) == counts(reference[1])
+    assert_same_store(store, reference[0])
+
+
+def test_second_writer_refused_while_a_cluster_run_holds_the_group(data, reference, cluster, fifo_views, tmp_path):
+    views, fifo, png = fifo_views
+    store = str(tmp_path / "features.zarr")
+    with ThreadPoolExecutor(2) as pool:
+        first = pool.submit(dist.run_extract_dask, config(data, store, views), cluster.scheduler.address)
+        wait_for(lambda: worker_running_unit(cluster, FIFO_UNIT), what="the first run's last unit to run")
+        with pytest.raises(StoreError, match="is being written by pid"):
+            dist.run_extract_dask(config(data, store), cluster.scheduler.address)  # a second cluster run
+        with pytest.raises(StoreError, match="is being written by pid"):
+            run_extract(config(data, store))  # or a sequential one
+        pool.submit(feed, fifo, png)
+        first.result(timeout=120)
+    assert_same_store(store, reference[0])
+
+
+DRIVER = textwrap.dedent("""
+    import sys
+    from pathlib import Path
+    from snare_features.distributed import run_extract_dask
+    from snare_features.encoders import EncoderSpec
+    from snare_features.extract import ExtractConfig
+    from snare_features.sources import ViewSource
+
+    views, ann, model, store = sys.argv[1:]
+    cfg = ExtractConfig(source=ViewSource(Path(views)), annotations=[Path(ann)], workers=0, progress=False,
+                        encoder=EncoderSpec(model, "none", "cpu"), store=store, unit_rows={"object": 8, "text": 16})
+    run_extract_dask(cfg, "local:1")
+""")
+
+
+def test_whole_cluster_killed_then_rerun_resumes(data, reference, cluster, fifo_views, tmp_path):
+    views, fifo, png = fifo_views
+    store = str(tmp_path / "features.zarr")
+    driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(views), str(data[1]), SPEC.model, store],
+                              cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:  # the one worker finishes every unit but the blocked last one; then driver, scheduler and worker die at once
+        wait_for(lambda: markers(store) == N_OBJECTS // UNITS["object"] - 1 or driver.poll() is not None,
+                 timeout=120, what="the other units")
+        assert driver.poll() is None, driver.stderr.read().decode()[-3000:]
+        group = [driver.pid] + [p.pid for p in psutil.Process(driver.pid).children(recursive=True)]
+        os.killpg(driver.pid, signal.SIGKILL)
+        driver.wait(timeout=30)
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+    wait_for(lambda: not any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+                             for p in group), timeout=30, what="the killed cluster's processes to go")
+    assert not FeatureStore(store).group().complete()
+    fifo.unlink()
+    fifo.write_bytes(png)
+    summary = dist.run_extract_dask(config(data, store, views), cluster.scheduler.address)  # takes the stale lock
+    assert summary.objects_encoded == UNITS["object"] and summary.objects_skipped == N_OBJECTS - UNITS["object"]
+    assert summary.texts_encoded == 0 and summary.texts_skipped == N_OBJECTS
+    assert_same_store(store, reference[0])
+
+
+def test_map_on_dask_keeps_order_and_raises_task_errors(cluster):
+    assert dist.map_on_dask(partial(pow, exp=2), range(25), "local:2", "squares", progress=False) == \
+        [i * i for i in range(25)]  # its own LocalCluster, closed after
+    address = cluster.scheduler.address
+    assert dist.map_on_dask(lambda s: s.upper(), ["a", "b"], address, "upper", progress=False) == ["A", "B"]
+    with pytest.raises(ZeroDivisionError):
+        dist.map_on_dask(partial(divmod, 1), [1, 0, 2], address, "divide", progress=False, retries=0)
+
+
+def test_cluster_argument_errors():
+    with pytest.raises(BadInputError, match="local:N"):
+        with dist.connect("local:zero"):
+            pass
+    with pytest.raises(BadInputError, match="could not reach a dask scheduler"):
+        with dist.connect("tcp://127.0.0.1:9", timeout="1s"):
+            pass
