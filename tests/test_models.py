@@ -18,6 +18,7 @@ from magic_model.models import (
     n_parameters,
 )
 from magic_model.models.layers import smoothed_cross_entropy
+from snare_features.errors import BadInputError
 
 B, M, K, DI, L, W, E = 6, 3, 4, 24, 7, 20, 24
 SMALL = dict(image_dim=DI, text_width=W, width=32, heads=4, feedforward=32, head_hidden=16)
@@ -129,10 +130,10 @@ def test_smoothed_ce_matches_reference_targets() -> None:
 
 
 def test_zero_shot_needs_joint_embedding_space() -> None:
-    with pytest.raises(ValueError, match="image_dim=512, pooled text dim=768"):
+    with pytest.raises(BadInputError, match="image_dim=512, pooled text dim=768"):
         build_model("zero-shot", image_dim=512, text_width=512, embed_dim=768)
 
 
 def test_ablation_flags_are_magic_only() -> None:
-    with pytest.raises(ValueError, match="MAGiC ablations"):
+    with pytest.raises(BadInputError, match="MAGiC ablations"):
         build_model("match", image_dim=8, text_width=8, embed_dim=8, object_context=False)

@@ -7,6 +7,7 @@ from torch import nn
 from magic_model.models.magic import Magic, MagicConfig
 from magic_model.models.match import Match, MatchConfig
 from magic_model.models.zero_shot import ZeroShot, ZeroShotConfig
+from snare_features.errors import BadInputError
 
 MODEL_NAMES = ("magic", "match", "zero-shot")
 
@@ -37,14 +38,14 @@ def build_model(
             )
         )
     if not (object_context and view_context):
-        raise ValueError(
+        raise BadInputError(
             f"--no-object-context / --no-view-context are MAGiC ablations, not options of {name!r}"
         )
     if name == "match":
         return Match(MatchConfig(image_dim=image_dim, embed_dim=embed_dim, dropout=dropout))
     if name == "zero-shot":
         return ZeroShot(ZeroShotConfig(image_dim=image_dim, embed_dim=embed_dim))
-    raise ValueError(f"unknown model {name!r}; choose one of {', '.join(MODEL_NAMES)}")
+    raise BadInputError(f"unknown model {name!r}; choose one of {', '.join(MODEL_NAMES)}")
 
 
 def n_parameters(model: nn.Module) -> int:

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from magic_model.models.layers import max_over_views
+from snare_features.errors import BadInputError
 
 
 @dataclass(frozen=True)
@@ -20,7 +21,7 @@ class ZeroShotConfig:
 
     def __post_init__(self) -> None:
         if self.image_dim != self.embed_dim:
-            raise ValueError(
+            raise BadInputError(
                 f"zero-shot needs image and pooled text embeddings of one size (CLIP's joint space); "
                 f"the store has image_dim={self.image_dim}, pooled text dim={self.embed_dim}"
             )

@@ -1,0 +1,263 @@
+"""SNARE entries joined to one encoder group of the feature store, served as batches of tensors.
+
+The split's objects and texts are read once, block by block, into compact float16 tables (views per
+object; language tokens packed end to end). A batch is then a handful of index gathers, so the data
+path costs a small fraction of a training step. All randomness comes from generators seeded by
+`(seed, epoch)`: an epoch replays identically after a resume, and evaluation is deterministic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from snare_features.errors import BadInputError, MissingFeaturesError
+from snare_features.sources import Annotation, annotation_objects, annotation_texts
+
+READ_BLOCK = 4096  # objects or texts per store read: bounds the memory of one read
+
+
+class TextTable(Protocol):
+    """What `read_texts` returns (snare_features.store.TextFeatures)."""
+
+    tokens: np.ndarray
+    lengths: np.ndarray
+    pooled: np.ndarray
+
+
+class FeatureGroup(Protocol):
+    """The part of `snare_features.store` encoder groups that the dataset reads."""
+
+    key: str
+    n_views: int
+    image_dim: int
+    text_width: int
+    embed_dim: int
+
+    def object_ids(self) -> list[str]: ...
+    def texts(self) -> list[str]: ...
+    def read_images(self, ids: Sequence[str]) -> np.ndarray: ...
+    def read_texts(self, texts: Sequence[str]) -> TextTable: ...
+
+
+@dataclass
+class Batch:
+    """Model inputs and targets. `labels` is -1 where the file has no answer (test files)."""
+
+    images: torch.Tensor  # (B, M, K, image_dim) float32
+    tokens: torch.Tensor  # (B, L, text_width) float32, L = longest text in the batch
+    token_pad: torch.Tensor  # (B, L) bool, True = padding
+    pooled: torch.Tensor  # (B, embed_dim) float32
+    labels: torch.Tensor  # (B,) int64
+    visual: torch.Tensor  # (B,) bool
+    blind: torch.Tensor  # (B,) bool
+    index: torch.Tensor  # (B,) int64 entry positions in the dataset
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+class SnareDataset:
+    """One split (annotation list) over one encoder group.
+
+    `views`: K of the group's views per object (random each sample in training, a fixed seeded
+    choice per object otherwise). `objects`: M candidates per entry; beyond an entry's own objects,
+    distractors are other objects of the split (redrawn each epoch in training, fixed otherwise).
+    Entries listing one object get a fixed second object of the split (label unchanged).
+    """
+
+    def __init__(
+        self,
+        annotations: Sequence[Annotation],
+        group: FeatureGroup,
+        *,
+        views: int | None = None,
+        objects: int = 2,
+        train: bool = False,
+        seed: int = 0,
+        source: str = "ANNOTATIONS",
+    ) -> None:
+        self.entries = list(annotations)
+        self.train, self.seed, self.source = train, seed, source
+        self.n_views = group.n_views if views is None else views
+        self.n_objects = objects
+        if not 1 <= self.n_views <= group.n_views:
+            raise BadInputError(f"--views {views}: the store group {group.key!r} has {group.n_views} views")
+        if objects < 2:
+            raise BadInputError(f"--objects {objects}: need at least 2 candidate objects")
+        if not self.entries:
+            raise BadInputError(f"{source}: no entries")
+        if train and any(a.ans is None for a in self.entries):
+            raise BadInputError(f"{source}: training needs labels ('ans'), this file has none")
+        self.object_ids = annotation_objects(self.entries)
+        self.texts = annotation_texts(self.entries)
+        if len(self.object_ids) < max(objects, 2):
+            raise BadInputError(f"{source}: {len(self.object_ids)} distinct objects, too few for {objects}")
+        stored_objects, stored_texts = group.object_ids(), group.texts()
+        self._check_in_store(group.key, stored_objects, stored_texts)
+        rng = np.random.default_rng([seed, 0])
+        self.own_objects = self._own_objects(rng)
+        self.distractors = self._draw_distractors(rng)
+        choice = rng.random((len(self.object_ids), group.n_views)).argsort(axis=1)[:, : self.n_views]
+        self.fixed_views = np.sort(choice, axis=1)
+        text_pos = {t: i for i, t in enumerate(self.texts)}
+        self.text_index = torch.tensor([text_pos[a.annotation] for a in self.entries])
+        self.labels = torch.tensor([-1 if a.ans is None else a.ans for a in self.entries])
+        self.visual = torch.tensor([a.visual is True for a in self.entries])
+        self.blind = torch.tensor([a.visual is False for a in self.entries])
+        self.images = self._read_images(group, stored_objects)
+        self.tokens, self.offsets, self.lengths, self.pooled = self._read_texts(group, stored_texts)
+        self.encoder = group.key
+        self.image_dim, self.text_width, self.embed_dim = group.image_dim, group.text_width, group.embed_dim
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def batches(self, batch_size: int, epoch: int = 0) -> Iterator[Batch]:
+        """All entries once: shuffled and augmented from `(seed, epoch)` in training, in order otherwise."""
+        n = len(self)
+        if not self.train:
+            for start in range(0, n, batch_size):
+                idx = np.arange(start, min(start + batch_size, n))
+                objs = np.concatenate([self.own_objects[idx], self.distractors[idx]], axis=1)
+                yield self._gather(idx, objs, self.fixed_views[objs], self.labels[idx])
+            return
+        rng = np.random.default_rng([self.seed, epoch + 1])
+        order = rng.permutation(n)
+        distractors = self._draw_distractors(rng)
+        for start in range(0, n, batch_size):
+            idx = order[start : start + batch_size]
+            objs = np.concatenate([self.own_objects[idx], distractors[idx]], axis=1)
+            perm = rng.random(objs.shape).argsort(axis=1)  # swap / shuffle candidates, label follows
+            objs = np.take_along_axis(objs, perm, axis=1)
+            labels = torch.from_numpy((perm == self.labels[idx].numpy()[:, None]).argmax(axis=1))
+            views = rng.random((*objs.shape, self.images.shape[1])).argsort(axis=2)[..., : self.n_views]
+            yield self._gather(idx, objs, views, labels)
+
+    def _gather(self, idx: np.ndarray, objs: np.ndarray, views: np.ndarray, labels: torch.Tensor) -> Batch:
+        index = torch.from_numpy(idx)
+        images = self.images[torch.from_numpy(objs)[..., None], torch.from_numpy(views)].float()
+        text = self.text_index[index]
+        lengths = self.lengths[text]
+        span = torch.arange(int(lengths.max()))
+        valid = span[None] < lengths[:, None]
+        positions = torch.where(valid, self.offsets[text][:, None] + span[None], 0)
+        tokens = self.tokens[positions].float() * valid[..., None]
+        return Batch(
+            images=images,
+            tokens=tokens,
+            token_pad=~valid,
+            pooled=self.pooled[text].float(),
+            labels=labels,
+            visual=self.visual[index],
+            blind=self.blind[index],
+            index=index,
+        )
+
+    def _check_in_store(self, key: str, objects: list[str], texts: list[str]) -> None:
+        hint = (
+            f"They are referenced by {self.source} but missing from encoder group {key!r}; add them with: "
+            f"snare-feat extract --screenshots DIR --annotations {self.source}"
+        )
+        stored = set(objects)
+        missing = [o for o in self.object_ids if o not in stored]
+        if missing:
+            raise MissingFeaturesError("object", missing, hint)
+        stored = set(texts)
+        missing = [t for t in self.texts if t not in stored]
+        if missing:
+            raise MissingFeaturesError("annotation", missing, hint)
+
+    def _own_objects(self, rng: np.random.Generator) -> np.ndarray:
+        pos = {o: i for i, o in enumerate(self.object_ids)}
+        own = np.empty((len(self.entries), 2), dtype=np.int64)
+        for row, entry in enumerate(self.entries):
+            if len(entry.objects) > 2:
+                raise BadInputError(f"{self.source}: entry {entry.index} lists {len(entry.objects)} objects")
+            first = pos[entry.objects[0]]
+            if len(entry.objects) == 2:
+                own[row] = first, pos[entry.objects[1]]
+            else:
+                other = int(rng.integers(len(self.object_ids) - 1))
+                own[row] = first, other + (other >= first)
+        return own
+
+    def _draw_distractors(self, rng: np.random.Generator) -> np.ndarray:
+        """(N, M - 2) objects of the split, distinct within each entry's candidates."""
+        n, extra = len(self.entries), self.n_objects - 2
+        out = np.empty((n, extra), dtype=np.int64)
+        todo = np.arange(n)
+        while len(todo):
+            draw = rng.integers(len(self.object_ids), size=(len(todo), extra))
+            out[todo] = draw
+            clash = (draw[:, :, None] == self.own_objects[todo][:, None, :]).any(axis=(1, 2))
+            ordered = np.sort(draw, axis=1)
+            todo = todo[clash | (ordered[:, 1:] == ordered[:, :-1]).any(axis=1)]
+        return out
+
+    def _read_images(self, group: FeatureGroup, stored: list[str]) -> torch.Tensor:
+        table = torch.empty((len(self.object_ids), group.n_views, group.image_dim), dtype=torch.float16)
+        for rows, ids in _store_order_blocks(self.object_ids, stored):
+            table[rows] = torch.from_numpy(np.asarray(group.read_images(ids), dtype=np.float16))
+        return table
+
+    def _read_texts(
+        self, group: FeatureGroup, stored: list[str]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tokens packed end to end `(sum of lengths, W)`, with per-text offsets, lengths and pooled."""
+        lengths = torch.empty(len(self.texts), dtype=torch.int64)
+        pooled = torch.empty((len(self.texts), group.embed_dim), dtype=torch.float16)
+        pieces: list[tuple[int, torch.Tensor]] = []
+        for rows, texts in _store_order_blocks(self.texts, stored):
+            feats = group.read_texts(texts)
+            block_lengths = torch.from_numpy(np.asarray(feats.lengths, dtype=np.int64))
+            tokens = torch.from_numpy(np.asarray(feats.tokens, dtype=np.float16))
+            lengths[rows] = block_lengths
+            pooled[rows] = torch.from_numpy(np.asarray(feats.pooled, dtype=np.float16))
+            pieces += [
+                (r, tokens[i, :n])
+                for i, (r, n) in enumerate(zip(rows.tolist(), block_lengths.tolist(), strict=True))
+            ]
+        pieces.sort(key=lambda piece: piece[0])
+        offsets = torch.cumsum(lengths, 0) - lengths
+        return torch.cat([p for _, p in pieces]), offsets, lengths, pooled
+
+
+def _store_order_blocks(wanted: list[str], stored: list[str]) -> Iterator[tuple[torch.Tensor, list[str]]]:
+    """Blocks of `wanted` (with their row positions) in store order, so each read touches few chunks."""
+    pos = {k: i for i, k in enumerate(stored)}
+    order = sorted(range(len(wanted)), key=lambda i: pos[wanted[i]])
+    for start in range(0, len(order), READ_BLOCK):
+        rows = order[start : start + READ_BLOCK]
+        yield torch.tensor(rows), [wanted[i] for i in rows]
+
+
+def open_split(
+    annotations: str | Path,
+    store: str | Path,
+    encoder: str | None = None,
+    *,
+    views: int | None = None,
+    objects: int = 2,
+    train: bool = False,
+    seed: int = 0,
+) -> SnareDataset:
+    """Load an annotation file and its features: the entry point train and evaluate use."""
+    from snare_features.sources import load_annotations
+    from snare_features.store import FeatureStore
+
+    group = FeatureStore(str(store)).group(encoder)
+    return SnareDataset(
+        load_annotations(annotations),
+        group,
+        views=views,
+        objects=objects,
+        train=train,
+        seed=seed,
+        source=str(annotations),
+    )

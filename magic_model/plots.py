@@ -1,0 +1,34 @@
+"""Training curves of a run: loss and validation accuracy per epoch, as a PNG next to the metrics."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def plot_curves(metrics: Sequence[dict[str, Any]], path: Path) -> None:
+    """Write `curves.png`: training loss (left) and visual / blind / all validation accuracy (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [m["epoch"] for m in metrics]
+    fig, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(10, 4))
+    trained = [m for m in metrics if m.get("train_loss") is not None]
+    ax_loss.plot([m["epoch"] for m in trained], [m["train_loss"] for m in trained], marker=".", label="train")
+    ax_loss.set(xlabel="epoch", ylabel="smoothed CE", title="loss")
+    for split in ("all", "visual", "blind"):
+        values = [math.nan if m[f"val_{split}"] is None else m[f"val_{split}"] for m in metrics]
+        ax_acc.plot(epochs, values, marker=".", label=f"val {split}")
+    ax_acc.set(xlabel="epoch", ylabel="accuracy", title="validation accuracy")
+    for ax in (ax_loss, ax_acc):
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)

@@ -1,0 +1,152 @@
+"""Seed sweeps (mean and std per split) and comparisons of two sweeps with Welch's t-test."""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from magic_model.config import TrainConfig
+from magic_model.rundir import CONFIG, LAST, atomic_write_bytes, run_summary
+from snare_features.errors import BadInputError
+
+SPLITS = ("visual", "blind", "all")
+SWEEP, SUMMARY = "sweep.json", "summary.json"
+Mapper = Callable[[Callable[[TrainConfig], dict[str, Any]], Iterable[TrainConfig]], Iterable[dict[str, Any]]]
+
+
+def train_one(config: TrainConfig) -> dict[str, Any]:
+    """Train (or resume, if it was started) one run; top-level and picklable, for any map (dask too)."""
+    from magic_model.train import resume, train
+
+    run = Path(config.out)
+    if (run / CONFIG).exists() and (run / LAST).exists():
+        return resume(run, progress=False)
+    return train(config, progress=False)
+
+
+def seed_configs(config: TrainConfig, seeds: Sequence[int]) -> list[TrainConfig]:
+    """One config per seed, each writing `OUT/seed-<s>`."""
+    return [replace(config, seed=s, out=str(Path(config.out) / f"seed-{s}")) for s in seeds]
+
+
+def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map) -> dict[str, Any]:
+    """Train every seed (through `mapper`: the builtin map, or a cluster's) and write `OUT/summary.json`."""
+    if not seeds:
+        raise BadInputError("--seeds: no seed given")
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / SWEEP, json.dumps({"config": config.to_dict(), "seeds": list(seeds)}).encode())
+    runs = list(mapper(train_one, seed_configs(config, seeds)))
+    return write_summary(out, runs)
+
+
+def resume_sweep(sweep_dir: str | Path, mapper: Mapper = map) -> dict[str, Any]:
+    """Finish every seed of a sweep started with `sweep` (finished seeds are only re-read)."""
+    spec = json.loads((Path(sweep_dir) / SWEEP).read_text())
+    return sweep(TrainConfig.from_dict(spec["config"]), spec["seeds"], mapper)
+
+
+def is_sweep(path: str | Path) -> bool:
+    return (Path(path) / SWEEP).exists()
+
+
+def write_summary(out: Path, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-seed best-validation accuracies, then mean and sample std per split."""
+    summary = {
+        "runs": runs,
+        "mean": {s: _mean([r["best"][s] for r in runs]) for s in SPLITS},
+        "std": {s: _std([r["best"][s] for r in runs]) for s in SPLITS},
+    }
+    atomic_write_bytes(out / SUMMARY, (json.dumps(summary, indent=2) + "\n").encode())
+    return summary
+
+
+def seed_results(path: str | Path) -> dict[int, dict[str, float]]:
+    """Best-validation accuracies per seed of a sweep directory, or of a single run."""
+    path = Path(path)
+    if is_sweep(path):
+        spec = json.loads((path / SWEEP).read_text())
+        dirs = [path / f"seed-{s}" for s in spec["seeds"]]
+    elif (path / CONFIG).exists():
+        dirs = [path]
+    else:
+        raise BadInputError(f"{path}: neither a run nor a seed sweep (no {CONFIG} or {SWEEP})")
+    results = {}
+    for run in dirs:
+        summary = run_summary(run)
+        results[summary["seed"]] = summary["best"]
+    return results
+
+
+def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
+    """Per-seed best-val accuracies side by side and Welch's unpaired two-tailed t-test per split."""
+    from scipy import stats
+
+    a, b = seed_results(run_a), seed_results(run_b)
+    tests = {}
+    for split in SPLITS:
+        xa = [r[split] for r in a.values() if r[split] is not None]
+        xb = [r[split] for r in b.values() if r[split] is not None]
+        test = stats.ttest_ind(xa, xb, equal_var=False) if len(xa) > 1 and len(xb) > 1 else None
+        tests[split] = {
+            "mean_a": _mean(xa),
+            "mean_b": _mean(xb),
+            "std_a": _std(xa),
+            "std_b": _std(xb),
+            "t": None if test is None else _finite(test.statistic),
+            "p": None if test is None else _finite(test.pvalue),
+        }
+    return {
+        "a": str(run_a),
+        "b": str(run_b),
+        "seeds_a": {str(k): v for k, v in a.items()},
+        "seeds_b": {str(k): v for k, v in b.items()},
+        "welch": tests,
+    }
+
+
+def format_comparison(result: dict[str, Any]) -> str:
+    """The comparison as a terminal table: one row per seed, then means, stds and the t-tests."""
+
+    def cell(value: float | None) -> str:
+        return "      -" if value is None else f"{100 * value:7.2f}"
+
+    head = f"{'seed':>6} | " + " ".join(f"{'A ' + s:>7} {'B ' + s:>7}" for s in SPLITS)
+    lines = [f"A = {result['a']}", f"B = {result['b']}", head, "-" * len(head)]
+    seeds = sorted(set(result["seeds_a"]) | set(result["seeds_b"]), key=int)
+    for seed in seeds:
+        ra, rb = result["seeds_a"].get(seed, {}), result["seeds_b"].get(seed, {})
+        lines.append(f"{seed:>6} | " + " ".join(f"{cell(ra.get(s))} {cell(rb.get(s))}" for s in SPLITS))
+    w = result["welch"]
+    lines.append("-" * len(head))
+    lines.append(
+        f"{'mean':>6} | " + " ".join(f"{cell(w[s]['mean_a'])} {cell(w[s]['mean_b'])}" for s in SPLITS)
+    )
+    lines.append(f"{'std':>6} | " + " ".join(f"{cell(w[s]['std_a'])} {cell(w[s]['std_b'])}" for s in SPLITS))
+    lines.append("Welch's t-test (unpaired, two-tailed), accuracies in %:")
+    for s in SPLITS:
+        t, p = w[s]["t"], w[s]["p"]
+        lines.append(
+            f"  {s:>6}: " + ("needs >= 2 seeds per side" if t is None and p is None else f"t = {t}, p = {p}")
+        )
+    return "\n".join(lines)
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return statistics.fmean(values) if values else None
+
+
+def _std(values: Sequence[float]) -> float | None:
+    """Sample standard deviation (ddof 1); 0 for one seed."""
+    if not values:
+        return None
+    return statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def _finite(value: float) -> float | None:
+    """NaN (e.g. both sides constant) becomes None, so the JSON stays valid."""
+    return None if value != value else float(value)

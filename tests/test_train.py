@@ -1,0 +1,172 @@
+"""Training runs over a real tiny store: run files, determinism, exact resume after a kill, evaluation."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from magic_model.config import TrainConfig
+from magic_model.evaluate import evaluate, predict
+from magic_model.rundir import read_metrics
+from magic_model.train import resume, train
+from snare_features.errors import BadInputError
+from snare_features.sources import load_annotations
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config(tiny_store, out: Path, **options) -> TrainConfig:
+    base = dict(
+        train=str(tiny_store.train),
+        val=str(tiny_store.val),
+        store=str(tiny_store.store_path),
+        out=str(out),
+        epochs=3,
+        batch_size=32,
+        warmup_steps=5,
+        seed=7,
+    )
+    return TrainConfig(**{**base, **options})
+
+
+def test_run_directory_and_evaluation(tiny_store, tmp_path: Path) -> None:
+    summary = train(config(tiny_store, tmp_path / "run"), progress=False)
+    run = tmp_path / "run"
+    info = json.loads((run / "config.json").read_text())
+    assert info["encoder"] == tiny_store.key and info["store"] == str(tiny_store.store_path)
+    assert info["config"]["epochs"] == 3 and info["config"]["optimizer"] == "adamw"
+    assert info["config"]["weight_decay"] == 0.01 and info["n_parameters"] == summary["n_parameters"] > 0
+    metrics = read_metrics(run)
+    assert [m["epoch"] for m in metrics] == [1, 2, 3] and metrics[-1]["step"] == 3 * 10
+    for name in ("last.pt", "best.pt", "curves.png"):
+        assert (run / name).stat().st_size > 0
+    best = max(metrics, key=lambda m: m["val_all"])
+    assert summary["best_epoch"] == best["epoch"] and summary["best"]["all"] == best["val_all"]
+    acc = evaluate(run, "val")
+    assert acc == {"visual": best["val_visual"], "blind": best["val_blind"], "all": best["val_all"], "n": 126}
+    preds = predict(run, tiny_store.test, tmp_path / "preds.json")
+    entries = load_annotations(tiny_store.test)
+    assert json.loads((tmp_path / "preds.json").read_text()) == preds
+    assert [(p["annotation"], tuple(p["objects"])) for p in preds] == [
+        (e.annotation, e.objects) for e in entries
+    ]
+    assert {p["pred_ans"] for p in preds} <= {0, 1}
+    with pytest.raises(BadInputError, match="--resume"):
+        train(config(tiny_store, run), progress=False)
+
+
+def test_same_seed_same_metrics(tiny_store, tmp_path: Path) -> None:
+    for name in ("a", "b"):
+        train(config(tiny_store, tmp_path / name, epochs=2), progress=False)
+    assert (tmp_path / "a/metrics.jsonl").read_text() == (tmp_path / "b/metrics.jsonl").read_text()
+
+
+@pytest.mark.parametrize("model", ["magic", "match"])
+def test_stop_and_resume_gives_identical_metrics(tiny_store, tmp_path: Path, model: str) -> None:
+    options = dict(model=model, views=4, objects=3) if model == "magic" else dict(model=model)
+    train(config(tiny_store, tmp_path / "full", **options), progress=False)
+    train(config(tiny_store, tmp_path / "cut", **options), progress=False, stop_after=1)
+    resume(tmp_path / "cut", progress=False, stop_after=1)
+    with open(tmp_path / "cut/metrics.jsonl", "a") as f:  # an epoch logged but killed before its checkpoint
+        f.write('{"epoch": 3, "val_all": 1.0}\n{"epo')
+    resume(tmp_path / "cut", progress=False)
+    assert (tmp_path / "full/metrics.jsonl").read_text() == (tmp_path / "cut/metrics.jsonl").read_text()
+
+
+def test_sigkill_and_resume_gives_identical_metrics(tiny_store, tmp_path: Path) -> None:
+    cfg = config(tiny_store, tmp_path / "killed", epochs=4)
+    train(config(tiny_store, tmp_path / "full", epochs=4), progress=False)
+    code = (
+        f"from magic_model.train import train; from magic_model.config import TrainConfig; "
+        f"train(TrainConfig(**{cfg.to_dict()!r}), progress=False)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
+    )
+    deadline = time.time() + 120
+    while not read_metrics(tmp_path / "killed") and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert len(read_metrics(tmp_path / "killed")) < 4, "the run finished before it could be killed"
+    resume(tmp_path / "killed", progress=False)
+    assert (tmp_path / "full/metrics.jsonl").read_text() == (tmp_path / "killed/metrics.jsonl").read_text()
+
+
+def test_zero_shot_writes_a_run_without_training(tiny_store, tmp_path: Path) -> None:
+    summary = train(config(tiny_store, tmp_path / "zs", model="zero-shot", epochs=None), progress=False)
+    metrics = read_metrics(tmp_path / "zs")
+    assert len(metrics) == 1 and metrics[0]["train_loss"] is None and summary["n_parameters"] == 0
+    assert evaluate(tmp_path / "zs")["all"] == metrics[0]["val_all"]
+    resume(tmp_path / "zs", progress=False)
+    assert read_metrics(tmp_path / "zs") == metrics
+
+
+def test_match_uses_its_own_recipe(tiny_store, tmp_path: Path) -> None:
+    cfg = config(tiny_store, tmp_path / "m", model="match", epochs=None, warmup_steps=None).resolved()
+    assert (cfg.epochs, cfg.optimizer, cfg.weight_decay, cfg.warmup_steps) == (50, "adam", 0.0, 0)
+    magic = config(tiny_store, tmp_path / "m", epochs=None, warmup_steps=None).resolved()
+    assert (magic.epochs, magic.optimizer, magic.weight_decay, magic.warmup_steps) == (
+        75,
+        "adamw",
+        0.01,
+        10_000,
+    )
+
+
+def test_cli_train_eval_predict_compare(tiny_store, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.app import get_app
+
+    runner = CliRunner()
+    common = [
+        "--train",
+        str(tiny_store.train),
+        "--val",
+        str(tiny_store.val),
+        "--store",
+        str(tiny_store.store_path),
+        "--epochs",
+        "1",
+        "--batch-size",
+        "32",
+        "--warmup-steps",
+        "5",
+        "--no-progress",
+    ]
+
+    def invoke(*args: str):
+        result = runner.invoke(get_app(), list(args))
+        assert result.exit_code == 0, result.output + repr(result.exception)
+        return result
+
+    invoke("train", *common, "--seeds", "0-1", "--out", str(tmp_path / "magic"))
+    invoke("train", *common, "--model", "match", "--seeds", "0-1", "--out", str(tmp_path / "match"))
+    summary = json.loads((tmp_path / "magic/summary.json").read_text())
+    assert [r["seed"] for r in summary["runs"]] == [0, 1] and set(summary["mean"]) == {
+        "visual",
+        "blind",
+        "all",
+    }
+    run = tmp_path / "magic/seed-1"
+    acc = json.loads(invoke("eval", str(run), "--split", "val", "--json").output.strip().splitlines()[-1])
+    assert set(acc) == {"visual", "blind", "all", "n"} and acc["n"] == 126
+    assert acc["all"] == summary["runs"][1]["best"]["all"]
+    invoke("predict", str(run), "--annotations", str(tiny_store.test), "--out", str(tmp_path / "preds.json"))
+    assert len(json.loads((tmp_path / "preds.json").read_text())) == 100
+    result = invoke("compare", str(tmp_path / "magic"), str(tmp_path / "match"), "--json")
+    comparison = json.loads(result.output.strip().splitlines()[-1])
+    assert set(comparison["seeds_a"]) == {"0", "1"} and set(comparison["welch"]) == {"visual", "blind", "all"}
+    assert "Welch" in result.output
+    resumed = invoke("train", "--resume", str(run), "--json").output.strip().splitlines()[-1]
+    assert json.loads(resumed)["best"] == summary["runs"][1]["best"]
+    failed = runner.invoke(get_app(), ["eval", str(tmp_path / "nothing-here")])
+    assert failed.exit_code != 0 and "not a run directory" in str(failed.exception)
