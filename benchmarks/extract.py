@@ -30,7 +30,7 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from snare_features.encoders import Encoder, EncoderSpec, load_encoder  # noqa: E402
-from snare_features.extract import ExtractConfig, decode_object, run_extract  # noqa: E402
+from snare_features.extract import ExtractConfig, decode_object, iter_decoded, run_extract  # noqa: E402
 from snare_features.sources import DEFAULT_VIEWS, ViewSource  # noqa: E402
 from snare_features.store import FeatureStore, unit_rows_for  # noqa: E402
 
@@ -88,7 +88,8 @@ class Meter:
 
     def __exit__(self, *_: object) -> None:
         self.seconds = time.perf_counter() - self._t
-        others = (_machine_busy() - self._busy) - (_own_cpu() - self._mine)
+        self.cpu = _own_cpu() - self._mine
+        others = (_machine_busy() - self._busy) - self.cpu
         self.others = max(0.0, others / self.seconds) if self.seconds else 0.0
 
 
@@ -109,8 +110,8 @@ def _own_cpu() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def bench_encoder(encoder: Encoder, images: torch.Tensor, batch: int, n_images: int) -> tuple[float, float]:
-    """images/s of encode_images alone (one warm-up batch first), and others' load meanwhile."""
+def bench_encoder(encoder: Encoder, images: torch.Tensor, batch: int, n_images: int) -> tuple[float, float, float]:
+    """images/s of encode_images alone (one warm-up batch first); others' load; our CPU-ms per image."""
     encoder.encode_images(images[:batch])
     done = 0
     with Meter() as m:
@@ -118,11 +119,11 @@ def bench_encoder(encoder: Encoder, images: torch.Tensor, batch: int, n_images: 
             idx = torch.arange(done, done + batch) % len(images)
             encoder.encode_images(images[idx])
             done += batch
-    return done / m.seconds, m.others
+    return done / m.seconds, m.others, 1000 * m.cpu / done
 
 
 def bench_pipeline(encoder: Encoder, shots: Path, ids: list[str], batch: int, workers: int,
-                   tmp: Path) -> tuple[float, float]:
+                   tmp: Path) -> tuple[float, float, float]:
     """images/s of run_extract from PNG files to a fresh store (the encoder is already loaded)."""
     src = tmp / f"shots-{len(ids)}"
     if not src.exists():  # a root holding just these objects
@@ -137,10 +138,19 @@ def bench_pipeline(encoder: Encoder, shots: Path, ids: list[str], batch: int, wo
         summary = run_extract(cfg, encoder)
     assert summary.images == len(ids) * len(DEFAULT_VIEWS), summary
     shutil.rmtree(store, ignore_errors=True)
-    return summary.images / m.seconds, m.others
+    return summary.images / m.seconds, m.others, 1000 * m.cpu / summary.images
 
 
-def bench_snare_loop(encoder: Encoder, shots: Path, ids: list[str], bf16: bool) -> tuple[float, float]:
+def bench_startup(encoder: Encoder, shots: Path, ids: list[str], workers: int) -> float:
+    """Seconds from starting `iter_decoded` to its first decoded object: spawning the decode worker(s)
+    and importing torch/open_clip there. A fixed cost per run, large against a short benchmark run."""
+    t0 = time.perf_counter()
+    for _ in iter_decoded(ViewSource(shots), ids[:1], encoder.preprocess, workers):
+        pass
+    return time.perf_counter() - t0
+
+
+def bench_snare_loop(encoder: Encoder, shots: Path, ids: list[str], bf16: bool) -> tuple[float, float, float]:
     """SNARE's script's shape: per image open -> preprocess -> encode_image(batch of 1) -> list in a dict."""
     model, preprocess = encoder.model, encoder.preprocess
     feats: dict[str, list[float]] = {}
@@ -151,7 +161,7 @@ def bench_snare_loop(encoder: Encoder, shots: Path, ids: list[str], bf16: bool) 
                 img = preprocess(Image.open(shots / oid / f"{oid}-{k}.png")).unsqueeze(0)
                 feats[f"{oid}-{k}"] = model.encode_image(img).float()[0].numpy().tolist()
                 n += 1
-    return n / m.seconds, m.others
+    return n / m.seconds, m.others, 1000 * m.cpu / n
 
 
 def bench_storage(tmp: Path, n_objects: int, dtype: str = "float16") -> dict[str, float]:
@@ -234,7 +244,7 @@ def main() -> None:
     source = ViewSource(shots)
     images = torch.cat([decode_object(source, oid, encoder.preprocess) for oid in ids[: max(1, 128 // 8)]])
 
-    rows: list[tuple[str, str, tuple[float, float]]] = []
+    rows: list[tuple[str, str, tuple[float, float, float]]] = []
     enc: dict[int, float] = {}
     pipe: dict[tuple[int, int], float] = {}
     for b in batches:  # interleaved, so that (a) and (b) of one batch size see similar machine load
@@ -247,6 +257,9 @@ def main() -> None:
             rows.append((f"(b) run_extract PNG->store, workers={workers}", f"batch {b}", r))
         print(f"  batch {b} done {time.perf_counter() - started:.0f}s", flush=True)
     best_b = max(enc, key=enc.get)
+    startup = {w: bench_startup(encoder, shots, ids, w) for w in (1, 2)}
+    n_images = len(ids) * len(DEFAULT_VIEWS)
+    steady = {(w, b): n_images / max(1e-9, n_images / r - startup[w]) for (w, b), r in pipe.items()}
 
     r32 = bench_snare_loop(encoder, shots, ids[:n_loop], bf16=False)
     r16 = bench_snare_loop(encoder, shots, ids[:n_loop], bf16=True)
@@ -259,17 +272,24 @@ def main() -> None:
     best_pipe_key = max(pipe, key=pipe.get)
     best_pipe = pipe[best_pipe_key]
 
-    print("\n| measurement | setting | images/s | other processes' load (cores) |\n|---|---|---:|---:|")
-    for what, setting, (r, others) in rows:
-        print(f"| {what} | {setting} | {r:.1f} | {others:.2f} |")
+    print("\n| measurement | setting | images/s | our CPU-ms per image | other processes' load (cores) |"
+          "\n|---|---|---:|---:|---:|")
+    for what, setting, (r, others, cpu_ms) in rows:
+        print(f"| {what} | {setting} | {r:.1f} | {cpu_ms:.1f} | {others:.2f} |")
     print("\n| ratio | value | target |\n|---|---:|---:|")
     print(f"| (b)/(a): best pipeline (workers={best_pipe_key[0]}, batch {best_pipe_key[1]}) / best encoder "
           f"(batch {best_b}) | {best_pipe / enc[best_b]:.2f} | >= 0.8 |")
     for workers in (1, 2):
         print(f"| (b)/(a) same batch {best_b}, workers={workers} | {pipe[workers, best_b] / enc[best_b]:.2f} | |")
+    best_steady = max(steady, key=steady.get)
+    print(f"| (b)/(a) steady state (run time minus the decode-worker start-up, workers={best_steady[0]}, "
+          f"batch {best_steady[1]}: {steady[best_steady]:.1f} img/s) | {steady[best_steady] / enc[best_b]:.2f} | |")
     print(f"| (b)/(c): best pipeline / SNARE loop fp32 | {best_pipe / loop32:.1f} | >= 4 |")
     print(f"| (b)/(c): best pipeline / SNARE loop bf16 (pipeline effect alone) | {best_pipe / loop16:.1f} | |")
     print(f"| (c) bf16 / fp32 (precision effect alone) | {loop16 / loop32:.1f} | |")
+    print("\ndecode-worker start-up (spawn + imports, to the first decoded object): "
+          + ", ".join(f"workers={w}: {t:.1f} s" for w, t in startup.items())
+          + f"; each (b) run pays it once ({n_images} images a run here)")
     print(f"\nstorage, {st['objects']} objects x 8 views x 512 (random features, float16; "
           f"{st['allocated_rows']} rows allocated in whole units):")
     print("| format | bytes/object | vs store |\n|---|---:|---:|")

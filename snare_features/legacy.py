@@ -252,8 +252,10 @@ def import_legacy(store_url: str | Path, frames_json_gz: str | Path, langfeat_js
         raise BadInputError(f"--name {name!r}: a group name must be non-empty, without '/', not starting with _ or .")
     store = FeatureStore(store_url, writable=True)
     dim = None
-    if name in store.keys():
-        dim = store.group(name).image_dim
+    if name in store.keys():  # check before parsing a 1 GB file
+        existing = store.group(name)
+        _check_same(existing, views, existing.image_dim, dtype)
+        dim = existing.image_dim
     frames, dim = load_legacy_frames(frames_json_gz, views, dim)
     texts = load_legacy_texts(langfeat_json_gz, dim) if langfeat_json_gz is not None else {}
     itemsize = np.dtype(dtype).itemsize
