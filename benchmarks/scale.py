@@ -4,6 +4,9 @@ memory as the number of objects grows 10x (it must stay flat: workers hold one u
     python benchmarks/scale.py                      # ViT-B-32 random init, bf16, 8 -> 80 objects
     python benchmarks/scale.py --objects 8 80 --workers 1 2 --no-sequential
 
+The last column says whether a cluster run's image features equal the sequential run's bit for bit
+(bf16 autocast on CPU gives different bits with 1 torch thread than with 2 or more; fp32 does not).
+
 Screenshots are generated (224x224 RGBA shapes on transparent background, ShapeNetSem layout). Each row
 uses a fresh LocalCluster whose workers load the encoder before the clock starts; the time still includes
 the driver's own encoder load and planning, which is why the marginal rate (between the smallest and the
@@ -30,6 +33,7 @@ from snare_features import distributed as dist  # noqa: E402
 from snare_features.encoders import EncoderSpec  # noqa: E402
 from snare_features.extract import ExtractConfig, run_extract  # noqa: E402
 from snare_features.sources import ViewSource  # noqa: E402
+from snare_features.store import FeatureStore  # noqa: E402
 
 
 def make_screenshots(root: Path, n: int, size: int = 224, seed: int = 0) -> None:
@@ -104,8 +108,10 @@ def main() -> None:
                     seconds, images, rss = run_cluster(subset, store, spec, workers, args.unit)
                 else:
                     seconds, images, rss = run_sequential(subset, store, spec, args.unit)
-                rows.append((name, n, images, seconds, rss))
-                shutil.rmtree(store, ignore_errors=True)
+                same = None
+                if workers and not args.no_sequential:  # bit for bit against the sequential store of the same size
+                    same = images_bytes(store) == images_bytes(tmp / f"store-sequential-{n}.zarr")
+                rows.append((name, n, images, seconds, rss, same))
                 print(f"  done {name} {n} objects in {seconds:.1f} s", file=sys.stderr, flush=True)
         print_table(rows)
         print(f"# load average at end {os.getloadavg()[0]:.1f}; this process peak RSS "
@@ -114,20 +120,25 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def print_table(rows: list[tuple[str, int, int, float, list[int]]]) -> None:
+def images_bytes(store: Path) -> bytes:
+    group = FeatureStore(str(store)).group()
+    return group.array("image")[:].tobytes()
+
+
+def print_table(rows: list[tuple[str, int, int, float, list[int], bool | None]]) -> None:
     header = f"{'runner':<11} {'objects':>7} {'images':>6} {'seconds':>8} {'img/s':>7} {'marginal img/s':>14} " \
-             f"{'peak RSS per worker (MiB)':>26} {'RSS vs smallest':>15}"
+             f"{'peak RSS per worker (MiB)':>26} {'RSS vs smallest':>15} {'== sequential':>13}"
     print(header)
     print("-" * len(header))
     first: dict[str, tuple[int, float, list[int]]] = {}
-    for name, n, images, seconds, rss in rows:
+    for name, n, images, seconds, rss, same in rows:
         base = first.setdefault(name, (images, seconds, rss))
         marginal = (images - base[0]) / (seconds - base[1]) if images > base[0] and seconds > base[1] else None
         growth = max(rss) / max(base[2]) if rss and base[2] else None
         rss_text = ", ".join(f"{r / 2**20:.0f}" for r in rss) if rss else "(driver process)"
         print(f"{name:<11} {n:>7} {images:>6} {seconds:>8.1f} {images / seconds:>7.1f} "
               f"{f'{marginal:.1f}' if marginal else '':>14} {rss_text:>26} "
-              f"{f'{growth:.2f}x' if growth else '':>15}")
+              f"{f'{growth:.2f}x' if growth else '':>15} {'' if same is None else ('yes' if same else 'no'):>13}")
 
 
 if __name__ == "__main__":

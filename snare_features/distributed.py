@@ -163,14 +163,21 @@ _CHECKED: set[tuple[EncoderSpec, tuple[int, ...], str, str]] = set()
 _LOAD = threading.Lock()
 
 
+def apply_worker_threads() -> int:
+    """Set torch's intra-op threads from SNARE_FEAT_TORCH_THREADS (set by `connect("local:N")` to cores / N;
+    dask alone leaves one per worker); call it at the top of any torch-heavy task. Returns the count."""
+    threads = os.environ.get(THREADS_ENV)
+    if threads and torch.get_num_threads() != int(threads):
+        torch.set_num_threads(int(threads))
+    return torch.get_num_threads()
+
+
 def worker_encoder(spec: EncoderSpec) -> Encoder:
     """The process's encoder for `spec`, built on first use and kept for every later task."""
     with _LOAD:
         encoder = _ENCODERS.get(spec)
         if encoder is None:
-            threads = os.environ.get(THREADS_ENV)
-            if threads:
-                torch.set_num_threads(int(threads))
+            apply_worker_threads()
             encoder = _ENCODERS[spec] = load_encoder(spec)
         return encoder
 
@@ -387,9 +394,13 @@ def _run_jobs(client: Any, jobs: list[TextJob | ObjectJob], progress: bool, n_vi
     }
     units_done = {"text": 0, "object": 0}
     results: list[JobResult] = []
+    keys = {f.key for f in futures}
+    unfinished = {f.key: f for f in futures}
     try:
         for future in as_completed(futures):
             result: JobResult = future.result()
+            future.release()  # a finished unit is never recomputed if the worker holding its result dies
+            del unfinished[future.key]
             if result.error is not None:
                 _raise_user_error(result.error)
             kind = kinds[future.key]
@@ -398,8 +409,8 @@ def _run_jobs(client: Any, jobs: list[TextJob | ObjectJob], progress: bool, n_vi
             bars[kind].set_postfix(units=f"{units_done[kind]}/{n_units[kind]}", refresh=False)
             results.append(result)
     except BaseException:
-        client.cancel(futures)
-        _drain(client, {f.key for f in futures})
+        client.cancel(list(unfinished.values()))
+        _drain(client, keys)
         raise
     finally:
         for bar in bars.values():
@@ -455,9 +466,19 @@ def worker_peak_rss(client: Any) -> dict[str, int]:
 
 
 def _peak_rss() -> int:
+    """VmHWM of this process. Not getrusage's ru_maxrss: Linux carries that across exec, so a worker
+    spawned (fork + exec) by a nanny living in a big driver process would report the driver's peak."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     import resource
 
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # KiB on Linux
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # KiB on Linux, bytes on macOS
 
 
-__all__ = ["connect", "map_on_dask", "run_extract_dask", "worker_encoder", "worker_peak_rss"]
+__all__ = ["apply_worker_threads", "connect", "map_on_dask", "run_extract_dask", "worker_encoder",
+           "worker_peak_rss"]
