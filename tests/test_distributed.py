@@ -249,6 +249,19 @@ def test_second_writer_refused_while_a_cluster_run_holds_the_group(data, referen
     assert_same_store(store, reference[0])
 
 
+def test_bad_images_skipped_like_sequential_or_stop_the_run(data, cluster, tmp_path):
+    views = tmp_path / "views"
+    shutil.copytree(data[0], views)
+    (views / "obj010" / "obj010-7.png").write_bytes(b"not a png")
+    want = run_extract(config(data, tmp_path / "seq.zarr", views, skip_bad=True))
+    got = dist.run_extract_dask(config(data, tmp_path / "dask.zarr", views, skip_bad=True), cluster.scheduler.address)
+    assert list(got.bad) == list(want.bad) == ["obj010"] and counts(got) == counts(want)
+    assert_same_store(str(tmp_path / "dask.zarr"), str(tmp_path / "seq.zarr"))
+    with pytest.raises(BadInputError, match="obj010-7.png: not a readable image"):  # returned, not retried
+        dist.run_extract_dask(config(data, tmp_path / "stop.zarr", views), cluster.scheduler.address)
+    assert not FeatureStore(tmp_path / "stop.zarr").fs.glob(f"{tmp_path}/stop.zarr/_locks/*.lock")
+
+
 DRIVER = textwrap.dedent("""
     import sys
     from pathlib import Path
