@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from magic_model.config import TrainConfig
-from magic_model.rundir import CONFIG, LAST, atomic_write_bytes, run_summary
+from magic_model.rundir import CONFIG, atomic_write_bytes, run_summary
 from snare_features.errors import BadInputError
 
 SPLITS = ("visual", "blind", "all")
@@ -22,9 +22,8 @@ def train_one(config: TrainConfig) -> dict[str, Any]:
     """Train (or resume, if it was started) one run; top-level and picklable, for any map (dask too)."""
     from magic_model.train import resume, train
 
-    run = Path(config.out)
-    if (run / CONFIG).exists() and (run / LAST).exists():
-        return resume(run, progress=False)
+    if (Path(config.out) / CONFIG).exists():
+        return resume(config.out, progress=False)
     return train(config, progress=False)
 
 

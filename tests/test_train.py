@@ -11,15 +11,26 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from magic_model.config import TrainConfig
 from magic_model.evaluate import evaluate, predict
+from magic_model.plots import plot_comparison
 from magic_model.rundir import read_metrics
 from magic_model.train import resume, train
 from snare_features.errors import BadInputError
 from snare_features.sources import load_annotations
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny models run fastest on one thread, and a busy 2-core machine makes 2 threads spin."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def config(tiny_store, out: Path, **options) -> TrainConfig:
@@ -47,6 +58,8 @@ def test_run_directory_and_evaluation(tiny_store, tmp_path: Path) -> None:
     assert [m["epoch"] for m in metrics] == [1, 2, 3] and metrics[-1]["step"] == 3 * 10
     for name in ("last.pt", "best.pt", "curves.png"):
         assert (run / name).stat().st_size > 0
+    plot_comparison({"magic": metrics, "again": metrics}, tmp_path / "comparison.png")
+    assert (tmp_path / "comparison.png").stat().st_size > 0
     best = max(metrics, key=lambda m: m["val_all"])
     assert summary["best_epoch"] == best["epoch"] and summary["best"]["all"] == best["val_all"]
     acc = evaluate(run, "val")
@@ -88,7 +101,9 @@ def test_sigkill_and_resume_gives_identical_metrics(tiny_store, tmp_path: Path) 
         f"train(TrainConfig(**{cfg.to_dict()!r}), progress=False)"
     )
     proc = subprocess.Popen(
-        [sys.executable, "-c", code], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"},
     )
     deadline = time.time() + 120
     while not read_metrics(tmp_path / "killed") and proc.poll() is None and time.time() < deadline:

@@ -1,0 +1,228 @@
+"""Commands for models: train (one seed, a seed sweep, or --resume), eval, predict, compare.
+
+The commands only parse options and call `magic_model` functions; torch is imported inside them.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cli.app import app
+
+DEFAULT_STORE = "cache/features.zarr"
+RunDir = Annotated[Path, typer.Argument(help="A run directory written by `snare-feat train --out`.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON on the last stdout line.")]
+
+
+def _absolute(path: str | Path) -> str:
+    """Local paths become absolute (a run must work from any folder); fsspec URLs stay as given."""
+    return str(path) if "://" in str(path) else str(Path(path).resolve())
+
+
+def _parse_seeds(spec: str) -> list[int]:
+    from snare_features.errors import BadInputError
+
+    match = re.fullmatch(r"\s*(\d+)\s*-\s*(\d+)\s*", spec)
+    if not match or int(match.group(1)) > int(match.group(2)):
+        raise BadInputError(f"--seeds {spec!r}: expected a range A-B with A <= B, e.g. 0-9")
+    return list(range(int(match.group(1)), int(match.group(2)) + 1))
+
+
+def _accuracy_line(name: str, acc: dict[str, Any]) -> str:
+    def pct(v: float | None) -> str:
+        return "   -" if v is None else f"{100 * v:5.1f}"
+
+    return f"{name:<12} visual {pct(acc['visual'])}  blind {pct(acc['blind'])}  all {pct(acc['all'])}"
+
+
+def _report_training(result: dict[str, Any], json_out: bool) -> None:
+    if "runs" in result:  # a seed sweep
+        for run in result["runs"]:
+            typer.echo(_accuracy_line(f"seed {run['seed']}", run["best"]))
+        typer.echo(_accuracy_line("mean", result["mean"]))
+        typer.echo(_accuracy_line("std", result["std"]))
+    else:
+        typer.echo(
+            f"{result['run_dir']}: {result['epochs_done']}/{result['epochs']} epochs, "
+            f"{result['n_parameters']:,} parameters, best epoch {result['best_epoch']}"
+        )
+        typer.echo(_accuracy_line("best val", result["best"]))
+        typer.echo(_accuracy_line("last val", result["last"]))
+    if json_out:
+        typer.echo(json.dumps(result))
+
+
+@app.command("train")
+def train_cmd(
+    train: Annotated[
+        Path | None, typer.Option("--train", help="Training annotation file (SNARE JSON).")
+    ] = None,
+    val: Annotated[
+        Path | None, typer.Option(help="Validation annotation file, evaluated every epoch.")
+    ] = None,
+    store: Annotated[str, typer.Option(help="Feature store: a local path or an fsspec URL.")] = DEFAULT_STORE,
+    encoder: Annotated[
+        str | None, typer.Option(help="Encoder group key; optional if the store has one.")
+    ] = None,
+    model: Annotated[str, typer.Option(help="magic | match | zero-shot")] = "magic",
+    no_object_context: Annotated[
+        bool,
+        typer.Option(
+            "--no-object-context", help="MAGiC ablation: each object with the language in its own sequence."
+        ),
+    ] = False,
+    no_view_context: Annotated[
+        bool,
+        typer.Option(
+            "--no-view-context", help="MAGiC ablation: views max-pooled to one token before the transformer."
+        ),
+    ] = False,
+    views: Annotated[
+        int | None, typer.Option(help="K random views per object (default: all stored).")
+    ] = None,
+    objects: Annotated[
+        int, typer.Option(help="M candidate objects per entry (distractors from the split).")
+    ] = 2,
+    epochs: Annotated[int | None, typer.Option(help="Default: 75 (MAGiC), 50 (MATCH).")] = None,
+    batch_size: Annotated[int, typer.Option(help="Training batch size.")] = 64,
+    lr: Annotated[float, typer.Option(help="Learning rate.")] = 1e-3,
+    warmup_steps: Annotated[
+        int | None, typer.Option(help="Linear warm-up steps; default 10000 (MAGiC), 0 (MATCH).")
+    ] = None,
+    view_mask: Annotated[float, typer.Option(help="Per-view masking probability in training (MAGiC).")] = 0.1,
+    lang_mask: Annotated[
+        float, typer.Option(help="Per-token language masking probability in training.")
+    ] = 0.2,
+    seed: Annotated[int | None, typer.Option(help="Seed of one run (default 0).")] = None,
+    seeds: Annotated[
+        str | None, typer.Option(help="Seed sweep A-B: OUT/seed-<s> each, OUT/summary.json.")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Run directory to create (or sweep directory with --seeds).")
+    ] = None,
+    resume: Annotated[
+        Path | None, typer.Option(help="Continue a killed run or sweep from its checkpoints.")
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train MAGiC (or an ablation, MATCH, zero-shot) from the feature store; keep best and last checkpoints.
+
+    Examples:
+
+      snare-feat train --train folds/train.json --val folds/val.json --out runs/magic
+
+      snare-feat train --train folds/train.json --val folds/val.json --no-view-context \\
+          --seeds 0-9 --out runs/no-vc
+
+      snare-feat train --train folds/train.json --val folds/val.json --model match --out runs/match
+
+      snare-feat train --train folds/train.json --val folds/val.json --views 4 --objects 3 --out runs/v4-m3
+
+      snare-feat train --resume runs/magic
+    """
+    from magic_model.config import TrainConfig
+    from magic_model.sweep import is_sweep, resume_sweep, sweep
+    from magic_model.train import resume as resume_run
+    from magic_model.train import train as train_run
+    from snare_features.errors import BadInputError
+
+    if resume is not None:
+        result = resume_sweep(resume) if is_sweep(resume) else resume_run(resume, progress=progress)
+        _report_training(result, json_out)
+        return
+    if (train is None and model != "zero-shot") or val is None or out is None:
+        raise BadInputError("train needs --train FILE --val FILE --out RUN_DIR (or --resume RUN_DIR)")
+    if seed is not None and seeds is not None:
+        raise BadInputError("give --seed S or --seeds A-B, not both")
+    cfg = TrainConfig(
+        train=_absolute(train) if train is not None else "",
+        val=_absolute(val),
+        out=_absolute(out),
+        store=_absolute(store),
+        encoder=encoder,
+        model=model,
+        object_context=not no_object_context,
+        view_context=not no_view_context,
+        views=views,
+        objects=objects,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        warmup_steps=warmup_steps,
+        view_mask=view_mask,
+        lang_mask=lang_mask,
+        seed=seed or 0,
+    ).resolved()
+    result = sweep(cfg, _parse_seeds(seeds)) if seeds is not None else train_run(cfg, progress=progress)
+    _report_training(result, json_out)
+
+
+@app.command("eval")
+def eval_cmd(
+    run_dir: RunDir,
+    split: Annotated[str, typer.Option(help="train | val: the file recorded in the run's config.")] = "val",
+    annotations: Annotated[
+        Path | None, typer.Option(help="Evaluate on this annotation file instead.")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Accuracy (visual, blind, all) of a run's best-validation checkpoint.
+
+    Examples:
+
+      snare-feat eval runs/magic --split val
+
+      snare-feat eval runs/magic --annotations my_val_subset.json --json
+    """
+    from magic_model.evaluate import evaluate
+
+    acc = evaluate(run_dir, split, annotations)
+    typer.echo(_accuracy_line(str(annotations or split), acc) + f"  (n = {acc['n']})")
+    if json_out:
+        typer.echo(json.dumps(acc))
+
+
+@app.command("predict")
+def predict_cmd(
+    run_dir: RunDir,
+    annotations: Annotated[Path, typer.Option(help="Annotation file to predict (labels not needed).")],
+    out: Annotated[Path, typer.Option(help="Prediction file to write (SNARE leaderboard format).")],
+) -> None:
+    """Write `[{"annotation", "objects", "pred_ans"}, ...]`, one entry per input entry, for the leaderboard.
+
+    Examples:
+
+      snare-feat predict runs/magic --annotations folds/test.json --out preds/magic-test.json
+    """
+    from magic_model.evaluate import predict
+
+    rows = predict(run_dir, annotations, out)
+    typer.echo(f"{len(rows)} predictions written to {out}")
+
+
+@app.command("compare")
+def compare_cmd(
+    run_a: Annotated[Path, typer.Argument(help="A run or seed-sweep directory.")],
+    run_b: Annotated[Path, typer.Argument(help="Another run or seed-sweep directory.")],
+    json_out: JsonOpt = False,
+) -> None:
+    """Best-validation accuracies per seed side by side, and Welch's unpaired two-tailed t-test per split.
+
+    Examples:
+
+      snare-feat compare runs/magic runs/no-vc
+
+      snare-feat compare runs/magic runs/match --json
+    """
+    from magic_model.sweep import compare, format_comparison
+
+    result = compare(run_a, run_b)
+    typer.echo(format_comparison(result))
+    if json_out:
+        typer.echo(json.dumps(result))
