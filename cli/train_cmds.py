@@ -115,14 +115,17 @@ def train_cmd(
 
     Examples:
 
-      snare-feat train --train folds/train.json --val folds/val.json --out runs/magic
+      snare-feat train --train train.json --val val.json --out runs/magic
 
-      snare-feat train --train folds/train.json --val folds/val.json --no-view-context \\
-          --seeds 0-9 --out runs/no-vc
+      snare-feat train --train train.json --val val.json --seeds 0-9 --out runs/magic10
 
-      snare-feat train --train folds/train.json --val folds/val.json --model match --out runs/match
+      snare-feat train --train train.json --val val.json --no-view-context --out runs/no-vc
 
-      snare-feat train --train folds/train.json --val folds/val.json --views 4 --objects 3 --out runs/v4-m3
+      snare-feat train --train train.json --val val.json --model match --out runs/match
+
+      snare-feat train --val val.json --model zero-shot --out runs/clip
+
+      snare-feat train --train train.json --val val.json --views 4 --objects 3 --out runs/v4
 
       snare-feat train --resume runs/magic
     """
@@ -178,7 +181,7 @@ def eval_cmd(
 
       snare-feat eval runs/magic --split val
 
-      snare-feat eval runs/magic --annotations my_val_subset.json --json
+      snare-feat eval runs/magic --annotations subset.json --json
     """
     from magic_model.evaluate import evaluate
 
@@ -198,7 +201,7 @@ def predict_cmd(
 
     Examples:
 
-      snare-feat predict runs/magic --annotations folds/test.json --out preds/magic-test.json
+      snare-feat predict runs/magic --annotations test.json --out preds.json
     """
     from magic_model.evaluate import predict
 
