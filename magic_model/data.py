@@ -81,8 +81,10 @@ class SnareDataset:
         train: bool = False,
         seed: int = 0,
         source: str = "ANNOTATIONS",
+        read_block: int = READ_BLOCK,
     ) -> None:
         self.entries = list(annotations)
+        self.read_block = read_block
         self.train, self.seed, self.source = train, seed, source
         self.n_views = group.n_views if views is None else views
         self.n_objects = objects
@@ -202,38 +204,43 @@ class SnareDataset:
 
     def _read_images(self, group: FeatureGroup, stored: list[str]) -> torch.Tensor:
         table = torch.empty((len(self.object_ids), group.n_views, group.image_dim), dtype=torch.float16)
-        for rows, ids in _store_order_blocks(self.object_ids, stored):
+        for rows, ids in _store_order_blocks(self.object_ids, stored, self.read_block):
             table[rows] = torch.from_numpy(np.asarray(group.read_images(ids), dtype=np.float16))
         return table
 
     def _read_texts(
         self, group: FeatureGroup, stored: list[str]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Tokens packed end to end `(sum of lengths, W)`, with per-text offsets, lengths and pooled."""
+        """Tokens packed end to end `(sum of lengths, W)` in read order; per-text offsets, lengths, pooled.
+
+        Each block is compacted as soon as it is read, so the padded block is the only transient copy.
+        """
         lengths = torch.empty(len(self.texts), dtype=torch.int64)
+        offsets = torch.empty(len(self.texts), dtype=torch.int64)
         pooled = torch.empty((len(self.texts), group.embed_dim), dtype=torch.float16)
-        pieces: list[tuple[int, torch.Tensor]] = []
-        for rows, texts in _store_order_blocks(self.texts, stored):
+        packed: list[torch.Tensor] = []
+        filled = 0
+        for rows, texts in _store_order_blocks(self.texts, stored, self.read_block):
             feats = group.read_texts(texts)
             block_lengths = torch.from_numpy(np.asarray(feats.lengths, dtype=np.int64))
             tokens = torch.from_numpy(np.asarray(feats.tokens, dtype=np.float16))
+            valid = torch.arange(tokens.shape[1])[None] < block_lengths[:, None]
+            packed.append(tokens[valid])  # row-major: texts stay contiguous, in block order
             lengths[rows] = block_lengths
+            offsets[rows] = filled + torch.cumsum(block_lengths, 0) - block_lengths
             pooled[rows] = torch.from_numpy(np.asarray(feats.pooled, dtype=np.float16))
-            pieces += [
-                (r, tokens[i, :n])
-                for i, (r, n) in enumerate(zip(rows.tolist(), block_lengths.tolist(), strict=True))
-            ]
-        pieces.sort(key=lambda piece: piece[0])
-        offsets = torch.cumsum(lengths, 0) - lengths
-        return torch.cat([p for _, p in pieces]), offsets, lengths, pooled
+            filled += int(block_lengths.sum())
+        return torch.cat(packed), offsets, lengths, pooled
 
 
-def _store_order_blocks(wanted: list[str], stored: list[str]) -> Iterator[tuple[torch.Tensor, list[str]]]:
+def _store_order_blocks(
+    wanted: list[str], stored: list[str], block: int
+) -> Iterator[tuple[torch.Tensor, list[str]]]:
     """Blocks of `wanted` (with their row positions) in store order, so each read touches few chunks."""
     pos = {k: i for i, k in enumerate(stored)}
     order = sorted(range(len(wanted)), key=lambda i: pos[wanted[i]])
-    for start in range(0, len(order), READ_BLOCK):
-        rows = order[start : start + READ_BLOCK]
+    for start in range(0, len(order), block):
+        rows = order[start : start + block]
         yield torch.tensor(rows), [wanted[i] for i in rows]
 
 

@@ -41,6 +41,15 @@ def test_batch_shapes_and_contents(tiny_store) -> None:
     np.testing.assert_array_equal(b.images[3, 1].numpy(), img.astype(np.float32))
 
 
+def test_block_wise_reads_give_the_same_batches(tiny_store) -> None:
+    group = FeatureStore(tiny_store.store_path).group()
+    entries = load_annotations(tiny_store.val)
+    whole, blocks = SnareDataset(entries, group), SnareDataset(entries, group, read_block=7)
+    for a, b in zip(whole.batches(50), blocks.batches(50), strict=True):
+        for name in ("images", "tokens", "token_pad", "pooled", "labels"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_one_object_entries_get_a_deterministic_second_object(tiny_store) -> None:
     entries = load_annotations(tiny_store.val)
     singles = [i for i, e in enumerate(entries) if len(e.objects) == 1]
