@@ -27,6 +27,9 @@ def render(
     size: Annotated[int, typer.Option("--size", min=8, help=SIZE_HELP)] = 224,
     backend: Annotated[str, typer.Option("--backend", help=BACKEND_HELP, callback=check_backend)] = "auto",
     force: Annotated[bool, typer.Option("--force", help="Re-render objects already complete.")] = False,
+    workers: Annotated[int, typer.Option(help="Rendering processes (spawned); 0 renders in this process.")] = 1,
+    cluster: Annotated[str | None, typer.Option(
+        help="Render on dask: 'local:N' worker processes or a scheduler address.")] = None,
 ) -> None:
     """Render meshes into 14 ShapeNetSem-style views each (6 axis views, then 8 around at 45 degrees).
 
@@ -39,10 +42,12 @@ def render(
         snare-feat render ShapeNetSem/models --out screenshots
 
         snare-feat render chair.glb --out shots --size 512 --backend egl --force
+
+        snare-feat render ShapeNetSem/models --out screenshots --cluster local:8
     """
     from snare_features.render import render_meshes
 
-    report = render_meshes(meshes, out, size=size, backend=backend, force=force)
+    report = render_meshes(meshes, out, size=size, backend=backend, force=force, workers=workers, cluster=cluster)
     typer.echo(f"rendered {len(report.rendered)}, skipped {len(report.skipped)}, failed {len(report.failed)}")
     for failure in report.failed:
         typer.echo(f"FAILED {failure['path']}: {failure['error']}", err=True)

@@ -6,17 +6,20 @@ SNARE and MAGiC use: view 6 from the front (+Z), view 8 from +X, view 12 from -X
 OBJ / glTF convention); each is centred and scaled so the longest side of its bounding box is 1.
 
 ``render_one`` is a pure per-object function (picklable arguments, one offscreen renderer cached per
-process and size), so a later issue can map it over a cluster; ``render_meshes`` is the serial loop.
+process and size); ``render_meshes`` maps it over spawned processes or a dask cluster.
 """
 
 from __future__ import annotations
 
 import glob
 import json
+import multiprocessing
 import os
 import sys
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -298,6 +301,11 @@ def render_one(
     return RenderResult(object_id, str(mesh_path), "rendered")
 
 
+def _render_item(item: tuple[str, Path], out: Path, size: int, force: bool, backend: str) -> RenderResult:
+    object_id, path = item
+    return render_one(path, out, size=size, force=force, object_id=object_id, backend=backend)
+
+
 def render_meshes(
     meshes: Path,
     out: Path,
@@ -305,21 +313,37 @@ def render_meshes(
     backend: str = "auto",
     force: bool = False,
     progress: bool = True,
+    workers: int = 1,
+    cluster: str | None = None,
 ) -> RenderReport:
     """Render every mesh under ``meshes`` (a file or folder) into ``out``, failures to render_failures.json.
 
     A bad file is reported with its path and reason while the others render. The failures file is
     rewritten on every run, so it always lists the last run's failures (an empty list when none).
+    Rendering runs in ``workers`` spawned processes (0: in this process), or on a dask ``cluster``:
+    besides using more cores, this keeps OpenGL out of the caller, since loading torchvision's
+    extension after an OSMesa context exists crashes the process.
     """
-    configure_backend(backend)
     from tqdm import tqdm
 
+    configure_backend(backend)  # checks the choice here; spawned workers inherit PYOPENGL_PLATFORM
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report = RenderReport()
     items = list(iter_meshes(Path(meshes)))
-    for object_id, path in tqdm(items, desc="render", unit="obj", disable=not progress):
-        report.add(render_one(path, out, size=size, force=force, object_id=object_id, backend=backend))
+    job = partial(_render_item, out=out, size=size, force=force, backend=backend)
+    if cluster:
+        from snare_features.distributed import map_on_dask
+
+        results = map_on_dask(job, items, cluster, "render", progress=progress)
+    elif workers > 0 and items:
+        with ProcessPoolExecutor(min(workers, len(items)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            results = list(tqdm(pool.map(job, items, chunksize=4), total=len(items), desc="render", unit="obj",
+                                disable=not progress))
+    else:
+        results = [job(item) for item in tqdm(items, desc="render", unit="obj", disable=not progress)]
+    for result in results:
+        report.add(result)
     tmp = out / f".{FAILURES_FILE}.tmp"
     tmp.write_text(json.dumps(report.failed, indent=1) + "\n")
     os.replace(tmp, out / FAILURES_FILE)

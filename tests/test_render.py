@@ -176,3 +176,19 @@ def test_render_cli(tmp_path: Path) -> None:
 def test_unknown_backend_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="osmesa"):
         render_meshes(tmp_path, tmp_path, backend="vulkan")
+
+
+def test_rendering_keeps_opengl_out_of_the_caller(tmp_path):
+    """torchvision's extension segfaults if it loads after an OSMesa context exists in the process:
+    render_meshes renders in spawned workers, so the caller can go on to encode with open_clip."""
+    import subprocess
+    import sys
+
+    mesh = tmp_path / "box.ply"
+    mesh.write_bytes(trimesh.creation.box().export(file_type="ply"))
+    script = ("import sys; from pathlib import Path; from snare_features.render import render_meshes\n"
+              "r = render_meshes(Path(sys.argv[1]), Path(sys.argv[2]), size=32, progress=False)\n"
+              "assert len(r.rendered) == 1\nimport torchvision, open_clip\nprint('ok')\n")
+    run = subprocess.run([sys.executable, "-c", script, str(mesh), str(tmp_path / "out")], capture_output=True,
+                         text=True, cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]
