@@ -166,6 +166,8 @@ def main() -> None:
     loop_sps = loop.samples / loop.seconds
     epoch_s = TRAIN_PAIRS / loop_sps + val_s
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    tables = [t for ds in (train_set, val_set) for t in (ds.images, ds.tokens, ds.pooled)]
+    table_mb = sum(t.numel() * t.element_size() for t in tables) / 2**20
     rows = [
         ("model", f"{args.model} ({n_parameters(model):,} parameters)"),
         ("torch threads", str(args.threads)),
@@ -183,7 +185,8 @@ def main() -> None:
         ("waiting for data", f"{100 * loop.data_seconds / loop.seconds:.2f} % of the loop"),
         ("data path alone, one epoch", f"{data_epoch_s:.1f} s ({TRAIN_PAIRS / data_epoch_s:,.0f} samples/s)"),
         ("validation (2,310 entries)", f"{val_s:.1f} s"),
-        ("peak memory (max RSS)", f"{peak_mb:,.0f} MiB"),
+        ("feature tables (train + val)", f"{table_mb:,.0f} MiB of float16 tensors"),
+        ("peak memory (max RSS)", f"{peak_mb:,.0f} MiB (torch import alone: ~700 MiB here)"),
         ("one epoch (train + val)", f"{epoch_s / 60:.1f} min"),
         (f"projected {args.epochs}-epoch run", f"{args.epochs * epoch_s / 3600:.1f} h on this CPU"),
     ]
