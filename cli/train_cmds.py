@@ -13,8 +13,8 @@ from typing import Annotated, Any
 import typer
 
 from cli.app import app
+from magic_model.config import DEFAULT_STORE
 
-DEFAULT_STORE = "cache/features.zarr"
 RunDir = Annotated[Path, typer.Argument(help="A run directory written by `snare-feat train --out`.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON on the last stdout line.")]
 

@@ -7,8 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from snare_features.errors import BadInputError
-
-DEFAULT_STORE = "cache/features.zarr"
+from snare_features.store import DEFAULT_STORE
 
 # What the authors' code uses when an option is left unset (REFERENCE.md sections 3 and 4).
 RECIPES: dict[str, dict[str, Any]] = {
