@@ -226,9 +226,9 @@ def main() -> None:
     quick = args.quick
     batches = [int(b) for b in args.batches.split(",")] if args.batches else ([32, 64] if quick else [16, 32, 64, 128])
     n_pipe = 12 if quick else 40
-    n_loop = 4 if quick else 12
+    n_loop = 2 if quick else 5
     n_store = 500 if quick else 2000
-    n_enc = 128 if quick else 256
+    n_enc = 128 if quick else 192
     tmp = Path(tempfile.mkdtemp(prefix="snare-bench-"))
     work = args.workdir or tmp
     started = time.perf_counter()
