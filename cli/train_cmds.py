@@ -108,6 +108,8 @@ def train_cmd(
     resume: Annotated[
         Path | None, typer.Option(help="Continue a killed run or sweep from its checkpoints.")
     ] = None,
+    cluster: Annotated[str | None, typer.Option(
+        help="Seed sweeps on dask, one seed a task: 'local:N' worker processes or a scheduler address.")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     json_out: JsonOpt = False,
 ) -> None:
@@ -127,6 +129,8 @@ def train_cmd(
 
       snare-feat train --train train.json --val val.json --views 4 --objects 3 --out runs/v4
 
+      snare-feat train --train train.json --val val.json --seeds 0-9 --cluster local:2 --out runs/magic10
+
       snare-feat train --resume runs/magic
     """
     from magic_model.config import TrainConfig
@@ -135,8 +139,13 @@ def train_cmd(
     from magic_model.train import train as train_run
     from snare_features.errors import BadInputError
 
+    mapper = map
+    if cluster is not None:
+        from snare_features.distributed import dask_mapper
+
+        mapper = dask_mapper(cluster, "seeds")
     if resume is not None:
-        result = resume_sweep(resume) if is_sweep(resume) else resume_run(resume, progress=progress)
+        result = resume_sweep(resume, mapper) if is_sweep(resume) else resume_run(resume, progress=progress)
         _report_training(result, json_out)
         return
     if (train is None and model != "zero-shot") or val is None or out is None:
@@ -162,7 +171,7 @@ def train_cmd(
         lang_mask=lang_mask,
         seed=seed or 0,
     ).resolved()
-    result = sweep(cfg, _parse_seeds(seeds)) if seeds is not None else train_run(cfg, progress=progress)
+    result = sweep(cfg, _parse_seeds(seeds), mapper) if seeds is not None else train_run(cfg, progress=progress)
     _report_training(result, json_out)
 
 

@@ -23,6 +23,7 @@ import uuid
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -155,6 +156,21 @@ class JobResult:
     bad: dict[str, str] = field(default_factory=dict)
     error: tuple[str, str] | None = None  # a user-facing error: (class name, message); not retried
     pid: int = 0
+
+
+def _with_worker_threads(fn: Callable[[T], R], item: T) -> R:
+    apply_worker_threads()
+    return fn(item)
+
+
+def dask_mapper(cluster: str, desc: str) -> Callable[[Callable[[T], R], Iterable[T]], list[R]]:
+    """A drop-in for `map` that runs each item as one task on `cluster` (seed sweeps: one seed a task).
+    One retry: the tasks given here resume from their own checkpoints."""
+
+    def mapper(fn: Callable[[T], R], items: Iterable[T]) -> list[R]:
+        return map_on_dask(partial(_with_worker_threads, fn), items, cluster, desc, retries=1)
+
+    return mapper
 
 
 # -- worker side --------------------------------------------------------------------------------------

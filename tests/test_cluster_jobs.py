@@ -1,0 +1,57 @@
+"""Seed sweeps and rendering on a real dask LocalCluster (2 worker processes)."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+from typer.testing import CliRunner
+
+from cli.app import get_app
+from snare_features.render import render_meshes
+
+
+@pytest.fixture(scope="module")
+def address():
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster:
+        yield cluster.scheduler_address
+
+
+@pytest.fixture
+def one_thread():
+    """Dask workers run torch on one thread; results are bitwise equal only at the same thread count."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_seed_sweep_one_seed_a_task_equals_local_sweep(tiny_store, address, one_thread, tmp_path):
+    common = ["train", "--train", str(tiny_store.train), "--val", str(tiny_store.val), "--store",
+              str(tiny_store.store_path), "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5",
+              "--no-progress", "--seeds", "0-1"]
+    runner = CliRunner()
+    for name, extra in (("local", []), ("cluster", ["--cluster", address])):
+        result = runner.invoke(get_app(), [*common, *extra, "--out", str(tmp_path / name)])
+        assert result.exit_code == 0, result.output + repr(result.exception)
+    local, cluster = (json.loads((tmp_path / n / "summary.json").read_text()) for n in ("local", "cluster"))
+    assert [r["seed"] for r in cluster["runs"]] == [0, 1]
+    assert [r["best"] for r in cluster["runs"]] == [r["best"] for r in local["runs"]]
+
+
+def test_render_on_a_cluster_equals_local_render(address, tmp_path):
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for i, mesh in enumerate((trimesh.creation.box(extents=(1, 2, 0.5)), trimesh.creation.icosphere())):
+        mesh.export(meshes / f"{i:032x}.ply")
+    on_cluster = render_meshes(meshes, tmp_path / "a", size=32, progress=False, cluster=address)
+    render_meshes(meshes, tmp_path / "b", size=32, progress=False)
+    assert len(on_cluster.rendered) == 2 and not on_cluster.failed
+    for png in sorted((tmp_path / "b").glob("*/*.png")):
+        other = tmp_path / "a" / png.relative_to(tmp_path / "b")
+        np.testing.assert_array_equal(np.asarray(Image.open(png)), np.asarray(Image.open(other)))
