@@ -1,0 +1,159 @@
+"""`snare-feat demo`: the whole pipeline on a built-in synthetic benchmark, in minutes on a laptop.
+
+synth (meshes + SNARE-format folds) -> render -> [contrastive warm-up of a small open_clip model,
+when no real weights are given] -> extract -> train MAGiC and MATCH -> evaluate -> report."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from magic_model.config import TrainConfig
+
+DEMO_CONFIG = Path(__file__).resolve().parents[1] / "snare_features" / "configs" / "demo-clip.json"
+MODELS = ("magic", "match")
+
+
+@dataclass
+class DemoConfig:
+    out: Path = Path("demo_out")
+    objects: int = 160
+    seed: int = 0
+    render_size: int = 96
+    model: str = str(DEMO_CONFIG)  # open_clip name or config JSON
+    pretrained: str | None = None  # real weights: skip the warm-up
+    warmup_steps: int = 400  # contrastive warm-up steps (only without real weights)
+    pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
+    epochs: int = 40
+    lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
+    workers: int = 1
+    progress: bool = True
+    say: Any = field(default=print, repr=False)
+
+
+def labelled_test_file(folds: Path) -> Path:
+    """test.json joined with test_answers.json, so the demo can score the hidden-label split."""
+    test = json.loads((folds / "test.json").read_text())
+    answers = json.loads((folds / "test_answers.json").read_text())
+    out = folds / "test_labelled.json"
+    out.write_text(json.dumps([e | a for e, a in zip(test, answers, strict=True)]))
+    return out
+
+
+def run_demo(cfg: DemoConfig) -> dict[str, Any]:
+    """Run every stage (each resumable: a rerun skips finished work) and return the report."""
+    from magic_model.evaluate import evaluate
+    from magic_model.plots import plot_comparison
+    from magic_model.rundir import read_metrics
+    from magic_model.sweep import train_one
+    from snare_features.encoders import EncoderSpec
+    from snare_features.extract import ExtractConfig, run_extract
+    from snare_features.sources import ViewSource
+    from snare_features.synth import synthesize
+    from snare_features.warmup import WarmupConfig, contrastive_warmup
+
+    started = time.perf_counter()
+    out, say = Path(cfg.out), cfg.say
+    bench, folds = out / "benchmark", out / "benchmark" / "folds"
+    say(f"[1/5] synthetic benchmark: {cfg.objects} objects, rendered at {cfg.render_size} px -> {bench}")
+    synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress)
+    pretrained = cfg.pretrained
+    if pretrained is None:
+        checkpoint, corpus = out / "encoder" / "warmup.pt", out / "pretrain"
+        say(
+            f"[2/5] NO CLIP WEIGHTS: the encoder is a small open_clip model ({Path(cfg.model).name}) trained "
+            f"from random init for {cfg.warmup_steps} steps with open_clip's contrastive loss on renders and "
+            f"descriptions of a separate corpus of {cfg.pretrain_objects} other synthetic objects (seed "
+            f"{cfg.seed + 1000}, none of them in the benchmark) plus the benchmark's TRAIN split; val and test "
+            f"objects are never seen. It is not CLIP; accuracies are not comparable to the paper's."
+        )
+        if not checkpoint.exists():
+            sources = [(bench / "screenshots", folds / "train.json")]
+            if cfg.pretrain_objects:
+                synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=64,
+                           progress=cfg.progress)
+                ids = json.loads((corpus / "objects.json").read_text()).keys()
+                if set(ids) & set(json.loads((bench / "objects.json").read_text())):
+                    raise RuntimeError("the pretraining corpus shares objects with the benchmark")
+                labelled_test_file(corpus / "folds")
+                sources += [(corpus / "screenshots", corpus / "folds" / f"{s}.json")
+                            for s in ("train", "val", "test_labelled")]
+            contrastive_warmup(
+                WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed),
+                progress=cfg.progress,
+            )
+        pretrained = str(checkpoint)
+    else:
+        say(f"[2/5] encoder: {cfg.model} with weights {pretrained}")
+    store = out / "features.zarr"
+    test_labelled = labelled_test_file(folds)
+    splits = [folds / f"{s}.json" for s in ("train", "val", "test")]
+    say(f"[3/5] extract image and token features -> {store}")
+    summary = run_extract(
+        ExtractConfig(
+            source=ViewSource(bench / "screenshots"),
+            annotations=splits,
+            encoder=EncoderSpec(cfg.model, pretrained, "auto", "fp32"),
+            store=str(store),
+            workers=cfg.workers,
+            progress=cfg.progress,
+        )
+    )
+    results: dict[str, Any] = {}
+    for model in MODELS:
+        run = out / "runs" / model
+        say(f"[4/5] train {model} for {cfg.epochs} epochs -> {run}")
+        train_one(
+            TrainConfig(
+                train=str(folds / "train.json"),
+                val=str(folds / "val.json"),
+                out=str(run),
+                store=str(store),
+                encoder=summary.encoder_key,
+                model=model,
+                epochs=cfg.epochs,
+                warmup_steps=cfg.lr_warmup_steps if model == "magic" else 0,
+                seed=cfg.seed,
+            )
+        )
+        results[model] = {
+            "val": evaluate(run, "val"),
+            "test": evaluate(run, annotations=test_labelled),
+            "curves": str(run / "curves.png"),
+        }
+    curves = out / "curves.png"
+    plot_comparison({m: read_metrics(out / "runs" / m) for m in MODELS}, curves)
+    report = {
+        "results": results,
+        "curves": str(curves),
+        "store": str(store),
+        "encoder_key": summary.encoder_key,
+        "benchmark": str(bench),
+        "encoder_weights": pretrained,
+        "seconds": round(time.perf_counter() - started),
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    say("[5/5] results (best-validation checkpoint; chance = 50%)\n" + format_table(results))
+    say(
+        f"artefacts: benchmark {bench}/ (meshes, screenshots, folds), features {store}, runs {out / 'runs'}/, "
+        f"curves {curves}, report {out / 'report.json'}  ({report['seconds']} s)"
+    )
+    return report
+
+
+def format_table(results: dict[str, Any]) -> str:
+    def pct(v: float | None) -> str:
+        return "  -  " if v is None else f"{100 * v:5.1f}"
+
+    lines = [f"{'model':<8} {'split':<5} {'visual':>6} {'blind':>6} {'all':>6} {'n':>5}"]
+    for model, res in results.items():
+        for split in ("val", "test"):
+            acc = res[split]
+            lines.append(
+                f"{model:<8} {split:<5} {pct(acc['visual']):>6} {pct(acc['blind']):>6} "
+                f"{pct(acc['all']):>6} {acc['n']:>5}"
+            )
+    return "\n".join(lines)
