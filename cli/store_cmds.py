@@ -31,7 +31,8 @@ def extract(
     precision: Annotated[str, typer.Option(help="fp32 | bf16 | fp16 (autocast; bf16 is ~3x faster on CPU)")] = "fp32",
     dtype: Annotated[str, typer.Option(help="Stored dtype: float16 | float32.")] = "float16",
     batch_size: Annotated[int, typer.Option(help="Images per forward pass.")] = 64,
-    workers: Annotated[int | None, typer.Option(help="Image-decoding processes (spawned); 0 decodes inline.")] = None,
+    workers: Annotated[int | None, typer.Option(
+        help="Spawned image-decoding processes; 0: a decoding thread (default on CPU; on CUDA cores-1).")] = None,
     skip_bad: Annotated[bool, typer.Option(help="Record bad objects in the store and leave them out.")] = False,
     force: Annotated[bool, typer.Option(help="Re-encode what is already stored.")] = False,
     cluster: Annotated[str | None, typer.Option(help="Run on dask: 'local:N' worker processes.")] = None,

@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import queue
 import threading
 import time
 import uuid
@@ -37,10 +36,10 @@ from snare_features.extract import (
     TEXT_BATCH,
     ExtractConfig,
     ExtractSummary,
-    _UnitBuffer,
-    decode_object,
+    encode_object_units,
     encode_text_units,
     open_encoder_group,
+    prefetch_decoded,
     requested,
 )
 from snare_features.sources import ViewSource
@@ -210,103 +209,27 @@ def _open(ref: GroupRef) -> tuple[Encoder, EncoderGroup]:
     return encoder, EncoderGroup(FeatureStore(ref.store, writable=True), ref.key)
 
 
-_END = object()
-
-
-def prefetch_decoded(source: ViewSource, object_ids: Sequence[str], preprocess: Any,
-                     depth: int) -> Iterator[tuple[int, torch.Tensor | None, str | None]]:
-    """Like `extract.iter_decoded`, but decoding runs in a thread of this process, at most `depth`
-    objects ahead: dask worker processes are daemonic and may not spawn DataLoader workers."""
-    out: queue.Queue = queue.Queue(maxsize=max(1, depth))
-    stop = threading.Event()
-
-    def put(item: Any) -> bool:
-        while not stop.is_set():
-            try:
-                out.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def decode() -> None:
-        try:
-            for i, object_id in enumerate(object_ids):
-                try:
-                    item: Any = (i, decode_object(source, object_id, preprocess), None)
-                except BadInputError as err:
-                    item = (i, None, str(err))
-                if not put(item):
-                    return
-            put(_END)
-        except BaseException as err:  # surfaces in the consumer, with its traceback
-            put(err)
-
-    thread = threading.Thread(target=decode, name="snare-decode", daemon=True)
-    thread.start()
-    try:
-        while True:
-            item = out.get()
-            if item is _END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        thread.join(timeout=5)
-
-
 def _user_error(result: JobResult, err: SnareFeatError) -> JobResult:
     result.error = (type(err).__name__, str(err))
     return result
 
 
 def encode_object_job(job: ObjectJob) -> JobResult:
-    """Encode and write the job's units, batching exactly as `encode_object_units` does (a batch closes at
-    batch_size images and at every unit boundary; tests compare the two batch for batch) while a thread
-    decodes ahead. User errors come back in the result, so dask does not retry them."""
+    """Encode and write the job's units with the sequential runner's own `encode_object_units` (so batches,
+    and values, are the same) while a thread decodes ahead. User errors come back in the result, so dask
+    does not retry them."""
     result = JobResult("object", [p.unit for p in job.plans], pid=os.getpid())
     try:
         encoder, group = _open(job.ref)
-        n_views = group.n_views
-        buffers = [_UnitBuffer(p, n_views, group.image_dim) for p in job.plans]
-        items = [(b, offset) for b in buffers for offset in range(len(b.plan.ids))]
-        ids = [b.plan.ids[o] for b, o in items]
-        pending: list[tuple[_UnitBuffer, int, torch.Tensor]] = []
+        depth = 2 * max(1, math.ceil(job.batch_size / max(1, group.n_views)))
 
-        def done(buf: _UnitBuffer) -> None:
-            buf.left -= 1
-            if buf.left == 0:
-                group.write_objects(buf.plan, buf.image, buf.bad)
+        def count(images: int) -> None:
+            result.images += images
 
-        def flush() -> None:
-            if not pending:
-                return
-            feats = encoder.encode_images(torch.cat([t for _, _, t in pending]))
-            feats = feats.reshape(len(pending), n_views, -1)
-            for (buf, offset, _), row in zip(pending, feats, strict=True):
-                buf.image[offset] = row
-                done(buf)
-            result.images += len(pending) * n_views
-            pending.clear()
-
-        per_batch = max(1, math.ceil(job.batch_size / max(1, n_views)))
-        for i, views, error in prefetch_decoded(job.source, ids, encoder.preprocess, 2 * per_batch):
-            buf, offset = items[i]
-            if pending and pending[0][0] is not buf:
-                flush()  # as in encode_object_units: batches never span units
-            if error is not None:
-                if not job.skip_bad:
-                    raise BadInputError(error)
-                buf.bad[offset] = result.bad[ids[i]] = error
-                done(buf)
-                continue
-            pending.append((buf, offset, views))
-            if len(pending) * n_views >= job.batch_size:
-                flush()
-        flush()
-        result.rows = len(ids)
+        result.bad = encode_object_units(
+            encoder, group, job.plans, lambda ids: prefetch_decoded(job.source, ids, encoder.preprocess, depth),
+            job.batch_size, job.skip_bad, count)
+        result.rows = sum(len(p.ids) for p in job.plans)
         return result
     except SnareFeatError as err:
         return _user_error(result, err)

@@ -7,9 +7,11 @@ workers (see `snare_features.distributed`)."""
 from __future__ import annotations
 
 import os
+import queue
+import threading
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -31,6 +33,7 @@ from snare_features.sources import (
 from snare_features.store import DEFAULT_STORE, EncoderGroup, FeatureStore, UnitPlan, unit_rows_for
 
 TEXT_BATCH = 256
+Decoded = Iterator[tuple[int, torch.Tensor | None, str | None]]  # (position, views, error) in order
 
 
 @dataclass
@@ -43,7 +46,7 @@ class ExtractConfig:
     store: str = DEFAULT_STORE
     dtype: str = "float16"
     batch_size: int = 64  # images per forward pass
-    workers: int = max(1, min(8, (os.cpu_count() or 2) - 1))
+    workers: int | None = None  # spawned decoding processes; None: 0 on CPU (a decoding thread), cores-1 on CUDA
     skip_bad: bool = False
     force: bool = False
     unit_rows: dict[str, int] | None = None  # override chunk/unit lengths (tests, tuning)
@@ -96,16 +99,66 @@ def _one_thread(_: int) -> None:
     torch.set_num_threads(1)  # decoding workers must not fight the encoder for cores
 
 
+_END = object()
+
+
+def prefetch_decoded(source: ViewSource, object_ids: Sequence[str], preprocess: Any,
+                     depth: int) -> Decoded:
+    """Decoded objects in order, decoding in a thread of this process at most `depth` objects ahead (PIL
+    releases the GIL). On CPU this beats spawned workers, which cost seconds of imports each and share the
+    same cores; dask worker processes are daemonic and may not spawn DataLoader workers at all."""
+    out: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def decode() -> None:
+        try:
+            for i, object_id in enumerate(object_ids):
+                try:
+                    item: Any = (i, decode_object(source, object_id, preprocess), None)
+                except BadInputError as err:
+                    item = (i, None, str(err))
+                if not put(item):
+                    return
+            put(_END)
+        except BaseException as err:  # surfaces in the consumer, with its traceback
+            put(err)
+
+    thread = threading.Thread(target=decode, name="snare-decode", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = out.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
 def iter_decoded(source: ViewSource, object_ids: Sequence[str], preprocess: Any, workers: int,
-                 pin: bool = False) -> Iterator[tuple[int, torch.Tensor | None, str | None]]:
-    """Decoded objects in order; with workers > 0 decoding runs in spawned processes beside the encoder."""
-    dataset = ObjectViews(source, object_ids, preprocess)
+                 pin: bool = False, ahead: int = 8) -> Decoded:
+    """Decoded objects in order: `workers` spawned decoding processes beside the encoder, or with
+    workers = 0 a decoding thread of this process; `ahead` objects are decoded in advance."""
     if workers <= 0:
-        yield from (dataset[i] for i in range(len(dataset)))
+        yield from prefetch_decoded(source, object_ids, preprocess, ahead)
         return
+    dataset = ObjectViews(source, object_ids, preprocess)
+    n = min(workers, len(dataset)) or 1
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=None, num_workers=min(workers, len(dataset)) or 1, multiprocessing_context="spawn",
-        worker_init_fn=_one_thread, prefetch_factor=8, pin_memory=pin)
+        dataset, batch_size=None, num_workers=n, multiprocessing_context="spawn", worker_init_fn=_one_thread,
+        prefetch_factor=max(2, -(-ahead // n)), pin_memory=pin)
     yield from loader
 
 
@@ -120,9 +173,14 @@ class _UnitBuffer:
         self.bad: dict[int, str] = {}
 
 
-def encode_object_units(encoder: Encoder, group: EncoderGroup, source: ViewSource, plans: Sequence[UnitPlan],
-                        batch_size: int, workers: int, skip_bad: bool, bar: tqdm | None = None) -> dict[str, str]:
-    """Encode and write whole object units; returns the bad objects (id -> reason) when skipping."""
+def encode_object_units(encoder: Encoder, group: EncoderGroup, plans: Sequence[UnitPlan],
+                        decode: Callable[[list[str]], Decoded], batch_size: int, skip_bad: bool,
+                        on_batch: Callable[[int], None] | None = None) -> dict[str, str]:
+    """Encode and write whole object units; returns the bad objects (id -> reason) when skipping.
+
+    `decode(ids)` yields `(position, views, error)` in order (spawned DataLoader workers locally, a
+    thread on dask workers). A batch closes at `batch_size` images and at every unit's end, so a unit's
+    values never depend on its neighbours: any runner that encodes whole units computes the same rows."""
     buffers = [_UnitBuffer(p, group.n_views, group.image_dim) for p in plans]
     items = [(b, offset) for b in buffers for offset in range(len(b.plan.ids))]
     pending: list[tuple[_UnitBuffer, int, torch.Tensor]] = []
@@ -141,16 +199,15 @@ def encode_object_units(encoder: Encoder, group: EncoderGroup, source: ViewSourc
         for (buf, offset, _), row in zip(pending, feats, strict=True):
             buf.image[offset] = row
             done(buf)
-        if bar is not None:
-            bar.update(len(pending) * group.n_views)
+        if on_batch is not None:
+            on_batch(len(pending) * group.n_views)
         pending.clear()
 
     ids = [b.plan.ids[o] for b, o in items]
-    pin = encoder.device.type == "cuda"
-    for i, views, error in iter_decoded(source, ids, encoder.preprocess, workers, pin):
+    for i, views, error in decode(ids):
         buf, offset = items[i]
         if pending and pending[0][0] is not buf:
-            flush()  # batches never span units: a unit's values do not depend on its neighbours
+            flush()
         if error is not None:
             if not skip_bad:
                 raise BadInputError(error)
@@ -273,8 +330,13 @@ def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None) -> ExtractSu
                           f"{encoder.context_length}-token context and were truncated", stacklevel=2)
         if object_plans:
             with tqdm(total=len(todo) * group.n_views, desc="images", unit="img", disable=not cfg.progress) as bar:
-                summary.bad = encode_object_units(encoder, group, cfg.source, object_plans, cfg.batch_size,
-                                                  cfg.workers, cfg.skip_bad, bar)
+                cuda = encoder.device.type == "cuda"
+                workers = cfg.workers if cfg.workers is not None else (min(8, (os.cpu_count() or 2) - 1) if cuda else 0)
+                ahead = max(8, 2 * -(-cfg.batch_size // group.n_views))  # the next batch decodes while one encodes
+                summary.bad = encode_object_units(
+                    encoder, group, object_plans,
+                    lambda ids: iter_decoded(cfg.source, ids, encoder.preprocess, workers, cuda, ahead),
+                    cfg.batch_size, cfg.skip_bad, bar.update)
     summary.objects_bad = len(summary.bad)
     summary.objects_encoded = len(todo) - summary.objects_bad
     summary.images = summary.objects_encoded * group.n_views

@@ -26,7 +26,14 @@ from PIL import Image
 from snare_features import distributed as dist
 from snare_features.encoders import Encoder, EncoderSpec
 from snare_features.errors import BadInputError, StoreError
-from snare_features.extract import ExtractConfig, ExtractSummary, encode_object_units, open_encoder_group, run_extract
+from snare_features.extract import (
+    ExtractConfig,
+    ExtractSummary,
+    encode_object_units,
+    iter_decoded,
+    open_encoder_group,
+    run_extract,
+)
 from snare_features.sources import ViewSource
 from snare_features.store import FeatureStore
 
@@ -188,7 +195,8 @@ def test_tasks_batch_exactly_like_the_sequential_runner(data, batch_size: int = 
 
     encoder.batches = []
     seq, plans = fresh(f"memory://seq-{batch_size}.zarr")
-    encode_object_units(encoder, seq, source, plans, batch_size, 0, False)
+    encode_object_units(encoder, seq, plans, lambda ids: iter_decoded(source, ids, encoder.preprocess, 0),
+                        batch_size, False)
     sequential_batches = encoder.batches
     assert sequential_batches == [24, 24, 16] * 3  # 3 objects of 8 views, closed early at each unit's end
 
