@@ -13,7 +13,6 @@ import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,7 @@ from snare_features.sources import (
     load_annotations,
     load_rgb,
 )
-from snare_features.store import DEFAULT_STORE, EncoderGroup, FeatureStore, UnitPlan, unit_rows_for
+from snare_features.store import DEFAULT_STORE, EncoderGroup, FeatureStore, UnitPlan, package_versions, unit_rows_for
 
 TEXT_BATCH = 256
 Decoded = Iterator[tuple[int, torch.Tensor | None, str | None]]  # (position, views, error) in order
@@ -253,7 +252,7 @@ def encode_text_units(encoder: Encoder, group: EncoderGroup, plans: Sequence[Uni
 # -- runner ---------------------------------------------------------------------------------------
 def group_attrs(encoder: Encoder, views: tuple[int, ...], dtype: str) -> dict[str, Any]:
     """Human-readable metadata kept beside the features."""
-    versions = {p: _version(p) for p in ("snare-feat", "open_clip_torch", "torch", "zarr", "numpy")}
+    versions = package_versions("snare-feat", "open_clip_torch", "torch", "zarr", "numpy")
     return {
         "model": encoder.spec.model,
         "model_name": encoder.model_name,
@@ -272,12 +271,6 @@ def group_attrs(encoder: Encoder, views: tuple[int, ...], dtype: str) -> dict[st
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
-
-def _version(package: str) -> str:
-    try:
-        return metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def open_encoder_group(cfg: ExtractConfig, encoder: Encoder) -> EncoderGroup:

@@ -16,7 +16,6 @@ import json
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from snare_features.errors import BadInputError, StoreError
 from snare_features.sources import DEFAULT_VIEWS, SCREENSHOT_VIEWS
-from snare_features.store import EncoderGroup, FeatureStore, unit_rows_for
+from snare_features.store import EncoderGroup, FeatureStore, package_versions, unit_rows_for
 
 LEGACY_SOURCE = "SNARE release"
 LEGACY_NOTE = "pooled text only; token features need snare-feat extract"
@@ -216,16 +215,10 @@ def _legacy_attrs(name: str, views: tuple[int, ...], dim: int, dtype: str, files
         "source": LEGACY_SOURCE,
         "note": LEGACY_NOTE,
         "files": files,
-        "versions": {p: _version(p) for p in ("snare-feat", "zarr", "numpy")},
+        "versions": package_versions("snare-feat", "zarr", "numpy"),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
-
-def _version(package: str) -> str:
-    try:
-        return metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def _check_same(group: EncoderGroup, views: tuple[int, ...], dim: int, dtype: str) -> None:

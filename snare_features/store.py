@@ -22,6 +22,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,17 @@ DEFAULT_STORE = "cache/features.zarr"
 CHUNK_BYTES = 1 << 20  # training reads decode whole chunks: >= 1 MiB each
 KINDS = ("object", "text")
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+
+
+def package_versions(*packages: str) -> dict[str, str]:
+    """Installed versions, recorded in group attrs so a store says what wrote it."""
+    versions = {}
+    for package in packages:
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = "unknown"
+    return versions
 
 
 def unit_rows_for(row_bytes: int, target: int = CHUNK_BYTES) -> int:

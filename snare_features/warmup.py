@@ -30,6 +30,7 @@ class WarmupConfig:
     lr: float = 5e-4
     weight_decay: float = 0.1
     augment: bool = True  # random shifts and horizontal flips of the views
+    pair_weight: float = 1.0  # weight of the within-pair loss: the description against its own distractor
     seed: int = 0
     views: tuple[int, ...] = DEFAULT_VIEWS
 
@@ -46,24 +47,28 @@ def augment_views(images: torch.Tensor, rng: np.random.Generator, pad: int = 4) 
 
 
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
-    """Train with ClipLoss on (random view of the described object, description); returns the checkpoint."""
+    """ClipLoss on (random view of the described object, description) plus a within-pair loss (the description
+    against a view of its distractor); returns the checkpoint."""
     import open_clip
 
     encoder = load_encoder(EncoderSpec(model=cfg.model, pretrained="none", device="cpu"))
     model = encoder.model.train()
     texts: list[str] = []
     targets: list[tuple[Path, str]] = []
+    distractors: list[tuple[Path, str]] = []
     for screenshots, labelled in cfg.sources:
-        entries = [a for a in load_annotations(labelled) if a.ans is not None]
+        entries = [a for a in load_annotations(labelled) if a.ans is not None and len(a.objects) == 2]
         texts += [a.annotation for a in entries]
         targets += [(Path(screenshots), a.objects[a.ans]) for a in entries]
-    objects = list(dict.fromkeys(targets))
+        distractors += [(Path(screenshots), a.objects[1 - a.ans]) for a in entries]
+    objects = list(dict.fromkeys(targets + distractors))
     row = {o: i for i, o in enumerate(objects)}
     sources = {s: ViewSource(s, cfg.views) for s, _ in cfg.sources}
     images = torch.stack([torch.stack([encoder.preprocess(load_rgb(p)) for p in sources[s].view_paths(o)])
                           for s, o in objects])  # (objects, views, 3, H, W): decoded once
     tokens = encoder.tokenizer(texts)
     target_rows = torch.tensor([row[t] for t in targets])
+    distractor_rows = torch.tensor([row[d] for d in distractors])
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
@@ -72,11 +77,15 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     bar = tqdm(range(cfg.steps), desc="contrastive warm-up", disable=not progress)
     for _ in bar:
         pick = torch.from_numpy(rng.choice(len(texts), size=min(cfg.batch_size, len(texts)), replace=False))
-        view = torch.from_numpy(rng.integers(0, len(cfg.views), size=len(pick)))
-        batch = images[target_rows[pick], view]
+        view = torch.from_numpy(rng.integers(0, len(cfg.views), size=(2, len(pick))))
+        batch = torch.cat([images[target_rows[pick], view[0]], images[distractor_rows[pick], view[1]]])
         image_features, text_features, scale = model(augment_views(batch, rng) if cfg.augment else batch,
                                                      tokens[pick])[:3]
-        loss = loss_fn(image_features, text_features, scale)
+        target, distractor = image_features.chunk(2)
+        loss = loss_fn(target, text_features, scale)
+        if cfg.pair_weight:  # hard negatives: which of the two objects of its pair the description names
+            logits = scale * torch.stack([(target * text_features).sum(-1), (distractor * text_features).sum(-1)], 1)
+            loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, torch.zeros_like(pick))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +42,18 @@ def make_screenshots(root: Path, object_ids: Iterable[str], size: int = 32, view
             ImageDraw.Draw(img).ellipse([x, size // 4, x + size // 2, size - 2], fill=colour)
             img.save(folder / f"{object_id}-{k}.png")
     return root
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """torch on one thread: tiny models run fastest so, a busy 2-core machine makes 2 threads spin, and
+    training is bitwise reproducible only at a fixed thread count (dask workers use one)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def snare_entries(name: str) -> list[dict]:

@@ -20,18 +20,8 @@ def address():
         yield cluster.scheduler_address
 
 
-@pytest.fixture
-def one_thread():
-    """Dask workers run torch on one thread; results are bitwise equal only at the same thread count."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def test_seed_sweep_one_seed_a_task_equals_local_sweep(tiny_store, address, one_thread, tmp_path):
+def test_seed_sweep_one_seed_a_task_equals_local_sweep(tiny_store, address, one_torch_thread, tmp_path):
+    """Dask workers run torch on one thread: results are bitwise equal only at the same thread count."""
     common = ["train", "--train", str(tiny_store.train), "--val", str(tiny_store.val), "--store",
               str(tiny_store.store_path), "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5",
               "--no-progress", "--seeds", "0-1"]

@@ -20,6 +20,8 @@ from magic_model.models import (
 from magic_model.models.layers import smoothed_cross_entropy
 from snare_features.errors import BadInputError
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 B, M, K, DI, L, W, E = 6, 3, 4, 24, 7, 20, 24
 SMALL = dict(image_dim=DI, text_width=W, width=32, heads=4, feedforward=32, head_hidden=16)
 VARIANTS = {
@@ -31,14 +33,6 @@ VARIANTS = {
     "zero-shot": lambda: ZeroShot(ZeroShotConfig(image_dim=DI, embed_dim=E)),
 }
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny models run fastest on one thread, and a busy 2-core machine makes 2 threads spin."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def inputs(seed: int = 0, b: int = B) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
 from magic_model.config import TrainConfig
 from magic_model.evaluate import evaluate, predict
@@ -21,16 +20,10 @@ from magic_model.train import resume, train
 from snare_features.errors import BadInputError
 from snare_features.sources import load_annotations
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 ROOT = Path(__file__).resolve().parents[1]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny models run fastest on one thread, and a busy 2-core machine makes 2 threads spin."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def config(tiny_store, out: Path, **options) -> TrainConfig:
