@@ -1,0 +1,29 @@
+"""A scaled-down `snare-feat demo`, end to end: synth -> render -> warm-up -> extract -> train -> report."""
+
+import json
+
+from magic_model.demo import DemoConfig, run_demo
+from snare_features.store import FeatureStore
+from snare_features.summary import verify_store
+
+
+def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
+    said: list[str] = []
+    cfg = DemoConfig(out=tmp_path / "demo", objects=24, render_size=32, warmup_steps=2, pretrain_objects=20,
+                     epochs=1, progress=False, say=said.append)
+    report = run_demo(cfg)
+    assert any("NOT CLIP" in line or "not CLIP" in line for line in said)
+    assert set(report["results"]) == {"magic", "match"}
+    for result in report["results"].values():
+        for split in ("val", "test"):
+            acc = result[split]
+            assert acc["n"] > 0 and 0 <= acc["all"] <= 1
+    assert (tmp_path / "demo" / "curves.png").stat().st_size > 0
+    assert json.loads((tmp_path / "demo" / "report.json").read_text())["results"] == report["results"]
+    store = FeatureStore(report["store"])
+    assert verify_store(store) == [] and store.group(report["encoder_key"]).n_views == 8
+    table = said[-2]
+    assert "magic" in table and "match" in table and "visual" in table
+
+    again = run_demo(cfg)  # every stage finds its work done
+    assert again["results"] == report["results"]
