@@ -26,8 +26,8 @@ class WarmupConfig:
     sources: tuple[tuple[Path, Path], ...]  # (screenshots folder, labelled SNARE annotation file) pairs
     out: Path  # where the state_dict goes
     steps: int = 300
-    batch_size: int = 64
-    lr: float = 5e-4
+    batch_size: int = 32  # descriptions a step; each brings its target and its distractor view
+    lr: float = 2e-3
     weight_decay: float = 0.1
     augment: bool = True  # random shifts and horizontal flips of the views
     pair_weight: float = 1.0  # weight of the within-pair loss: the description against its own distractor
