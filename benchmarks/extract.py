@@ -1,7 +1,8 @@
 """Extraction and storage benchmark: prints a table (not a test).
 
   (a) encoder alone on preprocessed tensors, per batch size: the ceiling
-  (b) the full pipeline, PNG files -> store (`run_extract`), workers 1 and 2, same batch sizes
+  (b) the full pipeline, PNG files -> store (`run_extract`), workers 0 (decoding thread, the CPU default),
+      1 and 2 (spawned decoding processes), same batch sizes
   (c) a per-image loop like SNARE's own extraction script (open, preprocess, encode_image on a batch
       of 1, features into a JSON-able dict), in fp32 as theirs and in bf16 to separate the effects
   storage: image-feature bytes per object in the store vs float32 raw vs SNARE's json.gz, and the
@@ -251,13 +252,13 @@ def main() -> None:
         r = bench_encoder(encoder, images, b, max(n_enc, 2 * b))
         enc[b] = r[0]
         rows.append(("(a) encoder alone, bf16", f"batch {b}", r))
-        for workers in (1, 2):
+        for workers in (0, 1, 2):  # 0: the CPU default, a decoding thread; 1, 2: spawned processes
             r = bench_pipeline(encoder, shots, ids, b, workers, tmp)
             pipe[workers, b] = r[0]
             rows.append((f"(b) run_extract PNG->store, workers={workers}", f"batch {b}", r))
         print(f"  batch {b} done {time.perf_counter() - started:.0f}s", flush=True)
     best_b = max(enc, key=enc.get)
-    startup = {w: bench_startup(encoder, shots, ids, w) for w in (1, 2)}
+    startup = {w: bench_startup(encoder, shots, ids, w) for w in (0, 1, 2)}
     n_images = len(ids) * len(DEFAULT_VIEWS)
     steady = {(w, b): n_images / max(1e-9, n_images / r - startup[w]) for (w, b), r in pipe.items()}
 
@@ -279,7 +280,7 @@ def main() -> None:
     print("\n| ratio | value | target |\n|---|---:|---:|")
     print(f"| (b)/(a): best pipeline (workers={best_pipe_key[0]}, batch {best_pipe_key[1]}) / best encoder "
           f"(batch {best_b}) | {best_pipe / enc[best_b]:.2f} | >= 0.8 |")
-    for workers in (1, 2):
+    for workers in (0, 1, 2):
         print(f"| (b)/(a) same batch {best_b}, workers={workers} | {pipe[workers, best_b] / enc[best_b]:.2f} | |")
     best_steady = max(steady, key=steady.get)
     print(f"| (b)/(a) steady state (run time minus the decode-worker start-up, workers={best_steady[0]}, "
