@@ -39,6 +39,7 @@ from snare_features.extract import (
     encode_object_units,
     encode_text_units,
     open_encoder_group,
+    plan_extract,
     prefetch_decoded,
     requested,
 )
@@ -371,11 +372,7 @@ def run_extract_dask(cfg: ExtractConfig, cluster: str) -> ExtractSummary:
     del encoder
     summary = ExtractSummary(encoder_key=group.key, store=cfg.store)
     with group.store.lock(group.key):
-        text_plans, summary.texts_skipped = group.plan("text", texts, cfg.force)
-        object_plans, summary.objects_skipped = group.plan("object", object_ids, cfg.force)
-        todo = [i for p in object_plans for i in p.ids]
-        if cfg.source is not None and not cfg.skip_bad:
-            cfg.source.check_objects(todo)
+        text_plans, object_plans, todo = plan_extract(cfg, group, object_ids, texts, summary)
         jobs: list[TextJob | ObjectJob] = list(text_jobs(ref, text_plans))
         if object_plans:
             source = replace(cfg.source, root=Path(_absolute(str(cfg.source.root))))

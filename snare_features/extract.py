@@ -301,6 +301,18 @@ def requested(cfg: ExtractConfig) -> tuple[list[str], list[str]]:
     return (objects if cfg.source else []), annotation_texts(annotations)
 
 
+def plan_extract(cfg: ExtractConfig, group: EncoderGroup, object_ids: list[str], texts: list[str],
+                 summary: ExtractSummary) -> tuple[list[UnitPlan], list[UnitPlan], list[str]]:
+    """Under the group lock: the text and object units to write, and the objects to encode (checked to
+    have folders unless bad ones are skipped). Counts what is already stored into `summary`."""
+    text_plans, summary.texts_skipped = group.plan("text", texts, cfg.force)
+    object_plans, summary.objects_skipped = group.plan("object", object_ids, cfg.force)
+    todo = [i for p in object_plans for i in p.ids]
+    if cfg.source is not None and not cfg.skip_bad:
+        cfg.source.check_objects(todo)
+    return text_plans, object_plans, todo
+
+
 def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None) -> ExtractSummary:
     """Encode everything the config asks for that the store does not hold yet."""
     started = time.perf_counter()
@@ -309,11 +321,7 @@ def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None) -> ExtractSu
     group = open_encoder_group(cfg, encoder)
     summary = ExtractSummary(encoder_key=group.key, store=cfg.store)
     with group.store.lock(group.key):
-        text_plans, summary.texts_skipped = group.plan("text", texts, cfg.force)
-        object_plans, summary.objects_skipped = group.plan("object", object_ids, cfg.force)
-        todo = [i for p in object_plans for i in p.ids]
-        if cfg.source is not None and not cfg.skip_bad:
-            cfg.source.check_objects(todo)
+        text_plans, object_plans, todo = plan_extract(cfg, group, object_ids, texts, summary)
         with tqdm(total=sum(len(p.ids) for p in text_plans), desc="texts", unit="txt",
                   disable=not cfg.progress or not text_plans) as bar:
             summary.texts_truncated = encode_text_units(encoder, group, text_plans, bar)
