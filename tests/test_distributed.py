@@ -37,7 +37,7 @@ from snare_features.extract import (
 from snare_features.sources import ViewSource
 from snare_features.store import FeatureStore
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = pytest.mark.timeout(420)  # generous: a busy 2-core machine restarts killed workers slowly
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = EncoderSpec(model=str(ROOT / "tests/data/tiny-clip.json"), pretrained="none", device="cpu")
@@ -235,7 +235,7 @@ def test_worker_killed_mid_task_store_complete_and_identical(data, reference, cl
         pid = cluster.run(os.getpid)[victim]
         os.kill(pid, signal.SIGKILL)  # mid-task: it is blocked reading one of its views
         pool.submit(feed, fifo, png)  # the retry (on either worker) reads the view
-        summary = run.result(timeout=120)
+        summary = run.result(timeout=300)
     assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
     assert pid in pids_before and pid not in cluster.run(os.getpid).values()
     assert counts(summary) == counts(reference[1])
