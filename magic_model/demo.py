@@ -25,7 +25,7 @@ class DemoConfig:
     render_size: int = 96
     model: str = str(DEMO_CONFIG)  # open_clip name or config JSON
     pretrained: str | None = None  # real weights: skip the warm-up
-    warmup_steps: int = 400  # contrastive warm-up steps (only without real weights)
+    warmup_steps: int = 2000  # contrastive warm-up steps (only without real weights); 400 left test at chance
     pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
     epochs: int = 40
     lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
