@@ -1,8 +1,8 @@
 """Extraction: plan units -> decode views -> encode -> write units, resumable at unit granularity.
 
-Reader (`ObjectViews`, decoded in spawned DataLoader workers), mapper (`Encoder`), writer
-(`EncoderGroup.write_*`), and a runner that drives them; the same per-unit functions run on dask
-workers (see `snare_features.distributed`)."""
+Reader (`iter_decoded`: a prefetch thread, or spawned DataLoader workers with `--workers N`), mapper
+(`Encoder`), writer (`EncoderGroup.write_*`), and a runner that drives them; `plan_extract` and
+`encode_object_units` are shared with the dask runner (`snare_features.distributed`)."""
 
 from __future__ import annotations
 

@@ -134,7 +134,7 @@ def test_all_real_snare_annotations(tmp_path):
     assert summary.texts_encoded == 9260 and summary.texts_truncated == 0
     group = FeatureStore(cfg.store).group()
     curly = next(t for t in group.texts() if not t.isascii())
-    feats = group.read_texts([curly, "the mug with the thinner handle"[:0] or group.texts()[0]])
+    feats = group.read_texts([curly, group.texts()[0]])
     enc = load_encoder(tiny_spec())
     with torch.inference_mode():
         pooled = enc.model.encode_text(enc.tokenizer([curly])).numpy()
