@@ -20,14 +20,14 @@ MODELS = ("magic", "match")
 @dataclass
 class DemoConfig:
     out: Path = Path("demo_out")
-    objects: int = 160
+    objects: int = 320  # 64 families: val gets 6 (about 190 entries), test 13; 160 left val at 3 families
     seed: int = 0
     render_size: int = 96
     model: str = str(DEMO_CONFIG)  # open_clip name or config JSON
     pretrained: str | None = None  # real weights: skip the warm-up
-    warmup_steps: int = 2000  # contrastive warm-up steps (only without real weights); 400 left test at chance
+    warmup_steps: int = 2500  # contrastive warm-up steps (only without real weights); 400 left test at chance
     pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
-    epochs: int = 40
+    epochs: int = 20  # validation plateaus after about 5 epochs at this size
     lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
     workers: int = 1
     progress: bool = True

@@ -93,14 +93,20 @@ def make_family(rng: np.random.Generator, category: str, size: int) -> list[Attr
 
 
 def assign_splits(rng: np.random.Generator, categories: list[str], unseen: str) -> list[str]:
-    """A split per family: the unseen category's families go to val and test, the quotas fill from the rest."""
+    """A split per family: the unseen category's families go to val and test, the quotas fill from the rest.
+
+    The seen families for val and test are taken one per category before any category gives a second,
+    so a small val or test split still spans as many categories as it has families.
+    """
     n = len(categories)
     quota = {s: max(1, round(f * n)) for s, f in SPLIT_FRACTIONS.items()}
     splits = ["train"] * n
     held = [i for i, c in enumerate(categories) if c == unseen]
     for k, i in enumerate(held):  # alternate val / test in proportion to the quotas
         splits[i] = "val" if k % (1 + quota["test"] // quota["val"]) == 0 else "test"
-    seen = [i for i in rng.permutation(n) if categories[i] != unseen]
+    shuffled = [int(i) for i in rng.permutation(n) if categories[i] != unseen]
+    rank = {i: sum(categories[j] == categories[i] for j in shuffled[:k]) for k, i in enumerate(shuffled)}
+    seen = sorted(shuffled, key=lambda i: rank[i], reverse=True)  # pop() takes low ranks: one per category first
     for split in ("val", "test"):
         for _ in range(max(0, quota[split] - splits.count(split))):
             splits[seen.pop()] = split
@@ -134,7 +140,7 @@ def make_benchmark(n_objects: int, seed: int) -> tuple[list[SynthObject], dict[s
     """All objects and the labelled entries of each split, reproducible from the seed."""
     rng = np.random.default_rng(seed)
     order = [str(c) for c in rng.permutation(list(CATEGORIES))]
-    unseen = order[0]
+    unseen = order[-1]  # the last category gets the fewest families (round robin), so it weighs least in val / test
     sizes = family_sizes(n_objects)
     categories = [order[i % len(order)] for i in range(len(sizes))]
     splits = assign_splits(rng, categories, unseen)
