@@ -11,12 +11,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torchvision  # noqa: F401
 from PIL import Image, ImageDraw
 
 from snare_features.encoders import EncoderSpec
 from snare_features.extract import ExtractConfig, run_extract
 from snare_features.sources import ViewSource
 
+# torchvision is imported above on purpose: some tests render with OSMesa in the pytest process, and
+# torchvision's extension segfaults when it first loads after an OSMesa context exists (any test order).
 ROOT = Path(__file__).resolve().parents[1]
 SNARE = ROOT.parent / "shared" / "snare" / "folds_adversarial"
 TINY_CONFIG = ROOT / "tests" / "data" / "tiny-clip.json"
