@@ -153,6 +153,24 @@ def test_splits_are_object_disjoint_with_an_unseen_category_and_adversarial_pair
                 assert abs(a.count - b.count) >= 2
 
 
+@pytest.mark.parametrize("n_objects, seed", [(160, 0), (320, 0), (320, 1), (1000, 2)])
+def test_val_and_test_spread_over_categories_and_the_unseen_one_weighs_least(n_objects: int, seed: int) -> None:
+    from collections import Counter
+
+    objects, _ = make_benchmark(n_objects, seed)
+    family = {o.family: (o.attrs.category, o.split) for o in objects}
+    per_category = Counter(c for c, _ in family.values())
+    (unseen,) = {c for c, _ in family.values()} - {c for c, s in family.values() if s == "train"}
+    assert per_category[unseen] == min(per_category.values())
+    for split in ("val", "test"):
+        seen = Counter(c for c, s in family.values() if s == split and c != unseen)
+        # a category gives a second family only once every seen category has given one
+        if len(seen) < len(CATEGORIES) - 1:
+            assert max(seen.values()) == 1
+        else:
+            assert max(seen.values()) - min(seen.values()) <= 1
+
+
 def test_same_seed_gives_identical_bytes_and_another_seed_other_ids(tmp_path: Path) -> None:
     runs = [tmp_path / name for name in ("a", "b", "c")]
     for out, seed in zip(runs, (5, 5, 6), strict=True):
