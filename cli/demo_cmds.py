@@ -19,6 +19,9 @@ def demo(
     pretrained: Annotated[str | None, typer.Option(
         help="Real weights (tag, checkpoint, local-dir:PATH): skips the contrastive warm-up.")] = None,
     epochs: Annotated[int | None, typer.Option(help="Training epochs for MAGiC and MATCH.")] = None,
+    warmup_steps: Annotated[int | None, typer.Option(
+        help="Contrastive warm-up steps of the small encoder (without --pretrained).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the benchmark, the warm-up and training.")] = None,
 ) -> None:
     """Synthesise a SNARE-format benchmark, render it, extract features, train MAGiC and MATCH, report.
 
@@ -28,12 +31,16 @@ def demo(
 
         snare-feat demo
 
+        snare-feat demo --out /tmp/demo-seed1 --seed 1
+
         snare-feat demo --out /tmp/demo --model ViT-B-32 --pretrained ~/weights/vit-b-32-openai.pt
     """
     from magic_model.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(out=out)
-    for name, value in (("objects", objects), ("model", model), ("pretrained", pretrained), ("epochs", epochs)):
+    options = {"objects": objects, "model": model, "pretrained": pretrained, "epochs": epochs,
+               "warmup_steps": warmup_steps, "seed": seed}
+    for name, value in options.items():
         if value is not None:
             setattr(cfg, name, value)
     run_demo(cfg)

@@ -6,6 +6,7 @@ when no real weights are given] -> extract -> train MAGiC and MATCH -> evaluate 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,21 @@ def labelled_test_file(folds: Path) -> Path:
     return out
 
 
+def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
+    """What the warm-up checkpoint depends on; a checkpoint made with other settings is trained again."""
+    return {"model": cfg.model, "steps": cfg.warmup_steps, "seed": cfg.seed, "objects": cfg.objects,
+            "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects}
+
+
+def clear_stale_run(run: Path, cfg: TrainConfig, say: Any) -> None:
+    """A run started with other settings (another encoder, other epochs) is trained again, not resumed."""
+    from magic_model.rundir import CONFIG, read_config
+
+    if (run / CONFIG).exists() and read_config(run)["config"] != cfg.resolved().to_dict():
+        say(f"{run}: settings changed since it was trained; training it again")
+        shutil.rmtree(run)
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run every stage (each resumable: a rerun skips finished work) and return the report."""
     from magic_model.evaluate import evaluate
@@ -62,7 +78,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress)
     pretrained = cfg.pretrained
     if pretrained is None:
-        checkpoint, corpus = out / "encoder" / "warmup.pt", out / "pretrain"
+        checkpoint, corpus = out / "encoder" / "warmup.pt", out / "pretrain" / f"{cfg.pretrain_objects}-objects"
+        settings = warmup_settings(cfg)
+        settings_file = checkpoint.with_suffix(".json")
         say(
             f"[2/5] NO CLIP WEIGHTS: the encoder is a small open_clip model ({Path(cfg.model).name}) trained "
             f"from random init for {cfg.warmup_steps} steps with open_clip's contrastive loss on renders and "
@@ -70,7 +88,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             f"{cfg.seed + 1000}, none of them in the benchmark) plus the benchmark's TRAIN split; val and test "
             f"objects are never seen. It is not CLIP; accuracies are not comparable to the paper's."
         )
-        if not checkpoint.exists():
+        if not (checkpoint.exists() and settings_file.exists()
+                and json.loads(settings_file.read_text()) == settings):
             sources = [(bench / "screenshots", folds / "train.json")]
             if cfg.pretrain_objects:
                 synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=64,
@@ -85,6 +104,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed),
                 progress=cfg.progress,
             )
+            settings_file.write_text(json.dumps(settings))
         pretrained = str(checkpoint)
     else:
         say(f"[2/5] encoder: {cfg.model} with weights {pretrained}")
@@ -106,19 +126,19 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     for model in MODELS:
         run = out / "runs" / model
         say(f"[4/5] train {model} for {cfg.epochs} epochs -> {run}")
-        train_one(
-            TrainConfig(
-                train=str(folds / "train.json"),
-                val=str(folds / "val.json"),
-                out=str(run),
-                store=str(store),
-                encoder=summary.encoder_key,
-                model=model,
-                epochs=cfg.epochs,
-                warmup_steps=cfg.lr_warmup_steps if model == "magic" else 0,
-                seed=cfg.seed,
-            )
+        train_cfg = TrainConfig(
+            train=str(folds / "train.json"),
+            val=str(folds / "val.json"),
+            out=str(run),
+            store=str(store),
+            encoder=summary.encoder_key,
+            model=model,
+            epochs=cfg.epochs,
+            warmup_steps=cfg.lr_warmup_steps if model == "magic" else 0,
+            seed=cfg.seed,
         )
+        clear_stale_run(run, train_cfg, say)
+        train_one(train_cfg)
         results[model] = {
             "val": evaluate(run, "val"),
             "test": evaluate(run, annotations=test_labelled),

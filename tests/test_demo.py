@@ -1,8 +1,10 @@
 """A scaled-down `snare-feat demo`, end to end: synth -> render -> warm-up -> extract -> train -> report."""
 
+import dataclasses
 import json
 
 from magic_model.demo import DemoConfig, run_demo
+from magic_model.rundir import read_config, read_metrics
 from snare_features.store import FeatureStore
 from snare_features.summary import verify_store
 
@@ -27,3 +29,12 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
 
     again = run_demo(cfg)  # every stage finds its work done
     assert again["results"] == report["results"]
+
+    said.clear()  # other settings: the warm-up and both runs are redone, not silently reused or resumed
+    changed = run_demo(dataclasses.replace(cfg, warmup_steps=3, epochs=2))
+    assert changed["encoder_key"] != report["encoder_key"]
+    assert sum("training it again" in line for line in said) == 2
+    for model in ("magic", "match"):
+        run = tmp_path / "demo" / "runs" / model
+        assert [r["epoch"] for r in read_metrics(run) if "val_all" in r][-1] == 2
+        assert read_config(run)["config"]["encoder"] == changed["encoder_key"]
