@@ -3,7 +3,8 @@
 A family is a base object plus variants that each change one different attribute, so a base-variant
 pair differs in one attribute and a variant-variant pair in two (SNARE pairs objects of one category).
 Splits are drawn per family, so val and test objects never appear in train, and one category (chosen
-by the seed) appears only in val and test.
+by the seed) appears only in val and test. Val and test are stratified by category, so a small demo-size
+val still spans several categories instead of a few families of one.
 """
 
 from __future__ import annotations
