@@ -72,10 +72,16 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     from snare_features.warmup import WarmupConfig, contrastive_warmup
 
     started = time.perf_counter()
+    stages: dict[str, float] = {}
+
+    def lap(stage: str) -> None:  # seconds since the previous lap: where a demo's time goes
+        stages[stage] = round(time.perf_counter() - started - sum(stages.values()), 1)
+
     out, say = Path(cfg.out), cfg.say
     bench, folds = out / "benchmark", out / "benchmark" / "folds"
     say(f"[1/5] synthetic benchmark: {cfg.objects} objects, rendered at {cfg.render_size} px -> {bench}")
     synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress)
+    lap("synth+render")
     pretrained = cfg.pretrained
     if pretrained is None:
         checkpoint, corpus = out / "encoder" / "warmup.pt", out / "pretrain" / f"{cfg.pretrain_objects}-objects"
@@ -108,6 +114,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         pretrained = str(checkpoint)
     else:
         say(f"[2/5] encoder: {cfg.model} with weights {pretrained}")
+    lap("warm-up")
     store = out / "features.zarr"
     test_labelled = labelled_test_file(folds)
     splits = [folds / f"{s}.json" for s in ("train", "val", "test")]
@@ -122,6 +129,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             progress=cfg.progress,
         )
     )
+    lap("extract")
     results: dict[str, Any] = {}
     for model in MODELS:
         run = out / "runs" / model
@@ -144,6 +152,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             "test": evaluate(run, annotations=test_labelled),
             "curves": str(run / "curves.png"),
         }
+        lap(f"train+eval {model}")
     curves = out / "curves.png"
     plot_comparison({m: read_metrics(out / "runs" / m) for m in MODELS}, curves)
     report = {
@@ -154,13 +163,15 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "benchmark": str(bench),
         "encoder_weights": pretrained,
         "seconds": round(time.perf_counter() - started),
+        "stage_seconds": stages,
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     say("[5/5] results (best-validation checkpoint; chance = 50%)\n" + format_table(results))
     say(
         f"artefacts: benchmark {bench}/ (meshes, screenshots, folds), features {store}, runs {out / 'runs'}/, "
-        f"curves {curves}, report {out / 'report.json'}  ({report['seconds']} s)"
+        f"curves {curves}, report {out / 'report.json'}"
     )
+    say(f"time: {report['seconds']} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()) + ")")
     return report
 
 

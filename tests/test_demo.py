@@ -24,8 +24,10 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
     assert json.loads((tmp_path / "demo" / "report.json").read_text())["results"] == report["results"]
     store = FeatureStore(report["store"])
     assert verify_store(store) == [] and store.group(report["encoder_key"]).n_views == 8
-    table = said[-2]
-    assert "magic" in table and "match" in table and "visual" in table
+    (table,) = [line for line in said if "visual" in line and "blind" in line]
+    assert "magic" in table and "match" in table
+    assert said[-1].startswith("time: ") and set(report["stage_seconds"]) == {
+        "synth+render", "warm-up", "extract", "train+eval magic", "train+eval match"}
 
     again = run_demo(cfg)  # every stage finds its work done
     assert again["results"] == report["results"]
