@@ -63,7 +63,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run every stage (each resumable: a rerun skips finished work) and return the report."""
     from magic_model.evaluate import evaluate
     from magic_model.plots import plot_comparison
-    from magic_model.rundir import read_metrics
+    from magic_model.rundir import atomic_write_bytes, read_metrics
     from magic_model.sweep import train_one
     from snare_features.encoders import EncoderSpec
     from snare_features.extract import ExtractConfig, run_extract
@@ -110,7 +110,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed),
                 progress=cfg.progress,
             )
-            settings_file.write_text(json.dumps(settings))
+            atomic_write_bytes(settings_file, json.dumps(settings).encode())  # after the checkpoint: a kill redoes it
         pretrained = str(checkpoint)
     else:
         say(f"[2/5] encoder: {cfg.model} with weights {pretrained}")
