@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
@@ -17,6 +18,9 @@ from snare_features.errors import BadInputError
 
 FEATURE_VERSION = 1  # bump when what a stored feature means changes
 RANDOM_INIT_SEED = 0  # `--pretrained none` always builds the same weights
+# torch has one global CPU generator per process: two threads seeding it and drawing init weights at once
+# interleave their draws, and each gets other weights (and another store key). Random init holds this lock.
+_RANDOM_INIT = threading.Lock()
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -82,7 +86,7 @@ def _create(spec: EncoderSpec, name: str):
             raise BadInputError(f"{local}: local-dir for --pretrained not found")
         return open_clip.create_model_and_transforms(name)
     if pretrained.lower() == "none":
-        with torch.random.fork_rng(devices=[]):
+        with _RANDOM_INIT, torch.random.fork_rng(devices=[]):
             torch.manual_seed(RANDOM_INIT_SEED)
             return open_clip.create_model_and_transforms(name, pretrained=None)
     looks_like_path = any(sep in pretrained for sep in "/\\") or pretrained.endswith((".pt", ".bin", ".safetensors"))

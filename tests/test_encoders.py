@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -32,6 +33,15 @@ def test_random_init_is_reproducible_and_keys_separate_definitions(tiny):
     assert tiny.key(views, "float16") != tiny.key(views, "float32")
     assert tiny.key(views, "float16") != tiny.key((6, 7), "float16")
     assert load_encoder(tiny_spec("bf16")).key(views, "float16") != tiny.key(views, "float16")
+
+
+def test_random_init_loaded_in_threads_at_once_gives_one_identity(tiny):
+    """A dask driver loads its encoder in one thread while another thread loads too: torch's one global generator
+    must not interleave their init draws (unlocked, 4 threads gave 8 keys for 8 loads)."""
+    views = tuple(range(6, 14))
+    with ThreadPoolExecutor(4) as pool:
+        keys = set(pool.map(lambda _: load_encoder(tiny_spec()).key(views, "float16"), range(8)))
+    assert keys == {tiny.key(views, "float16")}
 
 
 def test_text_features_match_full_forward_and_encode_text(tiny):
