@@ -3,6 +3,7 @@ also when a worker is killed mid-task or the whole cluster dies and the run is r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -89,7 +90,7 @@ def cluster() -> Iterator[Any]:
 
 
 @pytest.fixture
-def fifo_views(data: tuple[Path, Path], tmp_path: Path) -> Iterator[tuple[Path, Path, bytes]]:
+def fifo_views(data: tuple[Path, Path], cluster: Any, tmp_path: Path) -> Iterator[tuple[Path, Path, bytes]]:
     """A copy of the views where one view of the last unit is a named pipe: a task reading it blocks (really, in the
     worker's decode thread) until the test writes the PNG's bytes into it, so faults land mid-task every time."""
     views = tmp_path / "views"
@@ -99,12 +100,38 @@ def fifo_views(data: tuple[Path, Path], tmp_path: Path) -> Iterator[tuple[Path, 
     path.unlink()
     os.mkfifo(path)
     yield views, path, png
-    feed_nonblocking(path, png)  # release any reader still waiting (a failed test must not hang a worker)
+    # A failed test must not leave a task blocked on this pipe: the next test would take it for its own run's task.
+    deadline = time.monotonic() + 30
+    while running_snare_tasks(cluster) and time.monotonic() < deadline:
+        feed_nonblocking(path, png)
+        time.sleep(0.2)
+    if running_snare_tasks(cluster):
+        cluster.restart()
 
 
-def feed(path: Path, png: bytes) -> None:
-    with open(path, "wb") as f:  # blocks until a reader opens the pipe
+def feed(path: Path, png: bytes, timeout: float = 240.0) -> None:
+    """Write the view into the pipe once a reader has it open. Never blocks past `timeout` (a test's thread pool
+    must not hang): the open is non-blocking, retried until a reader is there."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)  # ENXIO while no process has the pipe open to read
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no task opened {path} to read within {timeout:.0f} s") from None
+            time.sleep(0.05)
+    os.set_blocking(fd, True)
+    with os.fdopen(fd, "wb") as f:
         f.write(png)
+
+
+def gone(pid: int) -> bool:
+    """The process has exited (its files closed), even if its parent has not reaped it yet."""
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
 
 
 def feed_nonblocking(path: Path, png: bytes) -> None:
@@ -147,6 +174,27 @@ def counts(summary: ExtractSummary) -> dict[str, Any]:
     return {k: v for k, v in summary.as_dict().items() if k not in ("seconds", "images_per_s", "store")}
 
 
+@contextlib.contextmanager
+def background() -> Iterator[ThreadPoolExecutor]:
+    """Threads for runs and feeds that a failing test leaves behind instead of joining (the fixture teardown then
+    unblocks them), so a failure is reported instead of hanging in the pool's shutdown."""
+    pool = ThreadPoolExecutor(2)
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+
+
+def result_within(future: Any, client: Any, timeout: float) -> Any:
+    """The run's result, or a failure that says which extraction tasks were still running."""
+    try:
+        return future.result(timeout=timeout)
+    except TimeoutError:
+        raise AssertionError(f"run not done after {timeout:.0f} s; running: {running_snare_tasks(client)}") from None
+
+
 def wait_for(check: Callable[[], Any], timeout: float = 60.0, what: str = "") -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -157,9 +205,16 @@ def wait_for(check: Callable[[], Any], timeout: float = 60.0, what: str = "") ->
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def running_snare_tasks(client: Any) -> dict[str, list[str]]:
+    """Keys of the extraction tasks each worker is executing now (workers with none left out)."""
+    running = client.run(lambda dask_worker: [str(ts.key) for ts in dask_worker.state.executing])
+    return {addr: [k for k in keys if k.startswith("snare-")] for addr, keys in running.items()
+            if any(k.startswith("snare-") for k in keys)}
+
+
 def worker_running_unit(client: Any, unit: int) -> str | None:
     """Address of the worker now executing the object task that holds `unit`."""
-    running = client.run(lambda dask_worker: [str(ts.key) for ts in dask_worker.state.executing])
+    running = running_snare_tasks(client)
     return next((addr for addr, keys in running.items() if any(f"snare-object-u{unit}-" in k for k in keys)), None)
 
 
@@ -229,14 +284,16 @@ def test_worker_killed_mid_task_store_complete_and_identical(data, reference, cl
     views, fifo, png = fifo_views
     store = str(tmp_path / "features.zarr")
     pids_before = set(cluster.run(os.getpid).values())
-    with ThreadPoolExecutor(2) as pool:
+    with background() as pool:
         run = pool.submit(dist.run_extract_dask, config(data, store, views), cluster.scheduler.address)
         victim = wait_for(lambda: worker_running_unit(cluster, FIFO_UNIT), what="the last unit's task to run")
         pid = cluster.run(os.getpid)[victim]
         os.kill(pid, signal.SIGKILL)  # mid-task: it is blocked reading one of its views
+        # Feed only once the victim has exited: while it dies it still holds the pipe open to read, so a write
+        # made then pairs with it and is lost with it, and the retry would wait for a writer forever.
+        wait_for(lambda: gone(pid), timeout=60, what=f"the killed worker (pid {pid}) to exit")
         pool.submit(feed, fifo, png)  # the retry (on either worker) reads the view
-        summary = run.result(timeout=300)
-    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+        summary = result_within(run, cluster, 240)
     assert pid in pids_before and pid not in cluster.run(os.getpid).values()
     assert counts(summary) == counts(reference[1])
     assert_same_store(store, reference[0])
@@ -245,7 +302,7 @@ def test_worker_killed_mid_task_store_complete_and_identical(data, reference, cl
 def test_second_writer_refused_while_a_cluster_run_holds_the_group(data, reference, cluster, fifo_views, tmp_path):
     views, fifo, png = fifo_views
     store = str(tmp_path / "features.zarr")
-    with ThreadPoolExecutor(2) as pool:
+    with background() as pool:
         first = pool.submit(dist.run_extract_dask, config(data, store, views), cluster.scheduler.address)
         wait_for(lambda: worker_running_unit(cluster, FIFO_UNIT), what="the first run's last unit to run")
         with pytest.raises(StoreError, match="is being written by pid"):
@@ -253,7 +310,7 @@ def test_second_writer_refused_while_a_cluster_run_holds_the_group(data, referen
         with pytest.raises(StoreError, match="is being written by pid"):
             run_extract(config(data, store))  # or a sequential one
         pool.submit(feed, fifo, png)
-        first.result(timeout=120)
+        result_within(first, cluster, 120)
     assert_same_store(store, reference[0])
 
 
