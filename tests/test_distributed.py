@@ -110,20 +110,9 @@ def fifo_views(data: tuple[Path, Path], cluster: Any, tmp_path: Path) -> Iterato
 
 
 def feed(path: Path, png: bytes, timeout: float = 240.0) -> None:
-    """Write the view into the pipe once a reader has it open. Never blocks past `timeout` (a test's thread pool
-    must not hang): the open is non-blocking, retried until a reader is there."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)  # ENXIO while no process has the pipe open to read
-            break
-        except OSError:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no task opened {path} to read within {timeout:.0f} s") from None
-            time.sleep(0.05)
-    os.set_blocking(fd, True)
-    with os.fdopen(fd, "wb") as f:
-        f.write(png)
+    """Write the view into the pipe once a reader has it open; never blocks past `timeout` (a test's thread pool
+    must not hang)."""
+    wait_for(lambda: feed_nonblocking(path, png), timeout=timeout, what=f"a task to open {path} to read")
 
 
 def gone(pid: int) -> bool:
@@ -134,13 +123,16 @@ def gone(pid: int) -> bool:
         return True
 
 
-def feed_nonblocking(path: Path, png: bytes) -> None:
+def feed_nonblocking(path: Path, png: bytes) -> bool:
+    """Write the view into the pipe if a process has it open to read now; False (nothing written) if none has."""
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)  # ENXIO while no process has the pipe open to read
     except OSError:
-        return  # no reader
+        return False
+    os.set_blocking(fd, True)
     with os.fdopen(fd, "wb") as f:
         f.write(png)
+    return True
 
 
 # -- helpers -------------------------------------------------------------------------------------------
