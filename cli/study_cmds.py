@@ -31,6 +31,8 @@ def study_cmd(
     data_order: Annotated[DataOrder, typer.Option(help="Training order (the authors': file).")] = DataOrder.file,
     views: Annotated[str, typer.Option(help="The fewer-views study: MAGiC and MATCH at each of these view counts.")
                      ] = "1,2,4",
+    variants: Annotated[str | None, typer.Option(
+        help="Only these rows, comma-separated (e.g. magic,match,no-object-context; MAGiC always runs).")] = None,
     cluster: Annotated[str | None, typer.Option(
         help="Spread the runs over dask: 'local:N' worker processes or a scheduler address.")] = None,
     parallel: Annotated[int | None, typer.Option(min=1, help="Train N runs side by side on this machine's device."
@@ -42,9 +44,9 @@ def study_cmd(
     """Train MAGiC, - object context, - view context, - both, MATCH (each seed) and zero-shot, and MAGiC and
     MATCH with fewer views; print mean +- std per split and Welch's t-test of each variant against MAGiC.
 
-    Writes OUT/study.json and OUT/study.png; a rerun resumes or re-reads finished runs. Where the benchmark
-    names each description's kind (kinds.json beside the annotation files, as `snare-feat synth` writes),
-    the table is broken down by kind too.
+    Writes OUT/study.json, OUT/study.png and OUT/study_curves.png (learning curves); a rerun resumes or
+    re-reads finished runs. Where the benchmark names each description's kind (kinds.json beside the
+    annotation files, as `snare-feat synth` writes), the table is broken down by kind too.
 
     Examples:
 
@@ -59,7 +61,7 @@ def study_cmd(
 
     on_interrupt(f"finished runs are kept in {out}; run the same command again to resume")
     try:
-        view_counts = tuple(int(v) for v in views.split(",") if v.strip())
+        view_counts = tuple(int(v) for v in views.split(",") if v.strip())  # "" : no fewer-views rows
     except ValueError:
         raise BadInputError(f"--views {views!r}: expected view counts like 1,2,4") from None
     base = TrainConfig(train=absolute(train), val=absolute(val), out=absolute(out), store=absolute(store),
@@ -68,9 +70,10 @@ def study_cmd(
     from snare_features.cluster import runs_mapper
 
     mapper = runs_mapper(cluster, parallel, "study")
+    only = tuple(v.strip() for v in variants.split(",") if v.strip()) if variants is not None else None
     result = run_study(StudyConfig(base, tuple(parse_seeds(seeds)), absolute(test) if test else None,
-                                   view_counts), mapper)
+                                   view_counts, only), mapper)
     typer.echo(format_study(result))
-    typer.echo(f"{out / 'study.json'}, {out / 'study.png'}", err=True)
+    typer.echo(f"{out / 'study.json'}, {out / 'study.png'}, {out / 'study_curves.png'}", err=True)
     if json_out:
         typer.echo(json.dumps(result))

@@ -22,7 +22,8 @@ from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 
 SPLITS = ("visual", "blind", "all")
-STUDY, FIGURE = "study.json", "study.png"
+STUDY, FIGURE, CURVES_FIGURE = "study.json", "study.png", "study_curves.png"
+CURVE_KEYS = ("val_all", "train_loss", "train_acc")
 KINDS_FILE = "kinds.json"  # beside an annotation file: {split name: [kind of each entry]} (synthetic benchmarks)
 REFERENCE = "magic"
 
@@ -38,9 +39,10 @@ class Variant:
     seeded: bool = True  # zero-shot has no training: one run stands for every seed
 
 
-def study_variants(views: Sequence[int] = (1, 2, 4)) -> list[Variant]:
+def study_variants(views: Sequence[int] = (1, 2, 4), only: Sequence[str] | None = None) -> list[Variant]:
     """The paper's Table 2 (MAGiC, - object context, - view context, - both, MATCH, zero-shot) and its
-    fewer-views study (MAGiC and MATCH at each of `views`)."""
+    fewer-views study (MAGiC and MATCH at each of `views`); with `only`, just those rows (MAGiC always: every
+    row is tested against it), so a scaled-up study can afford the rows it asks about."""
     rows = [
         Variant("magic", "magic"),
         Variant("no-object-context", "magic", {"object_context": False}),
@@ -51,7 +53,13 @@ def study_variants(views: Sequence[int] = (1, 2, 4)) -> list[Variant]:
     ]
     for k in views:
         rows += [Variant(f"magic-{k}v", "magic", views=k), Variant(f"match-{k}v", "match", views=k)]
-    return rows
+    if only is None:
+        return rows
+    unknown = sorted(set(only) - {v.name for v in rows})
+    if unknown:
+        raise BadInputError(f"--variants: no variant {', '.join(unknown)}; the study has "
+                            f"{', '.join(v.name for v in rows)}")
+    return [v for v in rows if v.name == REFERENCE or v.name in only]
 
 
 @dataclass(frozen=True)
@@ -63,12 +71,16 @@ class StudyConfig:
     seeds: tuple[int, ...]
     test: str | None = None
     views: tuple[int, ...] = (1, 2, 4)
+    only: tuple[str, ...] | None = None  # a subset of the variants (MAGiC always runs)
+
+    def variants(self) -> list[Variant]:
+        return study_variants(self.views, self.only)
 
     def runs(self) -> list[tuple[Variant, TrainConfig]]:
         """Every run of the study with its config, `OUT/<variant>/seed-<s>` (zero-shot: `OUT/zero-shot`)."""
         out = Path(self.base.out)
         runs = []
-        for variant in study_variants(self.views):
+        for variant in self.variants():
             base = replace(self.base, model=variant.model, options=dict(variant.options), views=variant.views,
                            warmup_steps=self.base.warmup_steps if variant.model == "magic" else None)
             if not variant.seeded:
@@ -95,10 +107,32 @@ def run_study(cfg: StudyConfig, mapper: Mapper = map) -> dict[str, Any]:
             scores.setdefault(variant.name, {}).setdefault(split, []).append(
                 {"seed": run_cfg.seed, **score_run(Path(run_cfg.out), path, kinds[split], run_cfg.device)})
     n_views = _stored_views(cfg.base)
-    result = summarize_study(scores, cfg, study_variants(cfg.views), n_views)
+    result = summarize_study(scores, cfg, cfg.variants(), n_views)
+    result["curves"] = learning_curves(runs)
     atomic_write(out / STUDY, (json.dumps(result, indent=2) + "\n").encode())
     plot_study(result, out / FIGURE)
+    plot_learning_curves(result["curves"], out / CURVES_FIGURE)
     return result
+
+
+def learning_curves(runs: list[tuple[Variant, TrainConfig]]) -> dict[str, Any]:
+    """Per epoch, mean and std over seeds of validation accuracy, training loss and accuracy, for every
+    trained variant with all views: whether a variant is still learning when training stops, or overfits.
+    Epochs every seed has finished only."""
+    from magic_model.rundir import read_metrics
+
+    per_variant: dict[str, list[list[dict[str, Any]]]] = {}
+    for variant, run_cfg in runs:
+        if variant.seeded and variant.views is None:
+            per_variant.setdefault(variant.name, []).append(read_metrics(Path(run_cfg.out)))
+    curves: dict[str, Any] = {}
+    for name, seeds in per_variant.items():
+        epochs = min(len(m) for m in seeds)
+        curves[name] = {"epoch": [seeds[0][e]["epoch"] for e in range(epochs)]}
+        for key in CURVE_KEYS:
+            columns = [[m[e][key] for m in seeds if m[e].get(key) is not None] for e in range(epochs)]
+            curves[name][key] = {"mean": [seed_mean(c) for c in columns], "std": [seed_std(c) for c in columns]}
+    return curves
 
 
 def _stored_views(base: TrainConfig) -> int:
@@ -174,8 +208,8 @@ def summarize_study(scores: dict[str, dict[str, list[dict[str, Any]]]], cfg: Stu
                 cell["kinds"] = {k: seed_mean([r["kinds"][k] for r in runs if k in r.get("kinds", {})]) for k in kinds}
             rows[variant.name][split] = cell
     views = sorted({v.views for v in variants if v.views is not None})
-    curve = {m: {str(k): rows[f"{m}-{k}v"]["val"]["all"] for k in views} | {"all": rows[m]["val"]["all"]}
-             for m in ("magic", "match")}
+    curve = {m: {str(k): rows[f"{m}-{k}v"]["val"]["all"] for k in views if f"{m}-{k}v" in rows}
+             | {"all": rows[m]["val"]["all"]} for m in ("magic", "match") if m in rows}
     return {"variants": rows, "seeds": list(cfg.seeds), "views": views, "views_curve": curve, "n_views": n_views,
             "train": cfg.base.train, "val": cfg.base.val, "test": cfg.test, "store": cfg.base.store,
             "encoder": cfg.base.encoder, "epochs": cfg.base.epochs}
@@ -250,16 +284,53 @@ def plot_study(result: dict[str, Any], path: Path) -> None:
     ks = [*views, every]
     for colour, model in (("tab:blue", "magic"), ("tab:orange", "match")):
         for split, style in zip(splits, ("-", "--"), strict=False):
-            cells = [rows[f"{model}-{k}v"][split]["all"] for k in views] + [rows[model][split]["all"]]
-            ax_views.errorbar(ks, [100 * (c["mean"] or math.nan) for c in cells], yerr=[100 * (c["std"] or 0)
-                              for c in cells], marker="o", capsize=3, color=colour, linestyle=style,
-                              label=f"{model} ({split})")
+            points = [(k, rows[f"{model}-{k}v"]) for k in views if f"{model}-{k}v" in rows]
+            points += [(every, rows[model])] if model in rows else []
+            if not points:  # a study run with --variants leaving MATCH out
+                continue
+            cells = [row[split]["all"] for _, row in points]
+            ax_views.errorbar([k for k, _ in points], [100 * (c["mean"] or math.nan) for c in cells],
+                              yerr=[100 * (c["std"] or 0) for c in cells], marker="o", capsize=3, color=colour,
+                              linestyle=style, label=f"{model} ({split})")
     ax_views.set_xscale("log", base=2)
     ax_views.set_xticks(ks, [*map(str, views), f"{every} (all)"])
     ax_views.set(xlabel="views per object", ylabel="accuracy, all (%)", title="fewer views")
     ax_views.legend()
     for ax in (ax_bars, ax_views):
         ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def plot_learning_curves(curves: dict[str, Any], path: Path) -> None:
+    """Validation accuracy and training loss against epochs, mean over seeds with a +- std band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from magic_model.plots import save_figure
+
+    fig, (ax_val, ax_loss) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for name, curve in curves.items():
+        for ax, key, scale in ((ax_val, "val_all", 100), (ax_loss, "train_loss", 1)):
+            pairs = [(e, m, s or 0) for e, m, s in zip(curve["epoch"], curve[key]["mean"], curve[key]["std"],
+                                                       strict=True) if m is not None]
+            if not pairs:
+                continue
+            epochs, means, stds = (list(v) for v in zip(*pairs, strict=True))
+            line = ax.plot(epochs, [scale * m for m in means], label=name)[0]
+            ax.fill_between(epochs, [scale * (m - s) for m, s in zip(means, stds, strict=True)],
+                            [scale * (m + s) for m, s in zip(means, stds, strict=True)], color=line.get_color(),
+                            alpha=0.15)
+    ax_val.axhline(50, color="grey", linestyle=":", linewidth=1)
+    ax_val.set(xlabel="epoch", ylabel="val accuracy, all (%)", title="validation (mean \u00b1 std over seeds)")
+    ax_loss.set(xlabel="epoch", ylabel="training loss", title="training loss")
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in (ax_val, ax_loss):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     save_figure(fig, path)
 
 

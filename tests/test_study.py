@@ -54,6 +54,13 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
     assert saved["variants"]["match"]["val"]["all"]["values"] == result["variants"]["match"]["val"]["all"]["values"]
     with Image.open(tmp_path / "study" / "study.png") as png:
         assert png.size[0] > 800 and png.size[1] > 300
+    curves = result["curves"]  # learning curves: every trained all-views variant, mean over the seeds' epochs
+    assert set(curves) == {"magic", "no-object-context", "no-view-context", "no-context", "match"}
+    per_seed = [read_metrics(tmp_path / "study" / "match" / f"seed-{s}")[0]["val_all"] for s in (0, 1)]
+    assert curves["match"]["epoch"] == [1] and curves["match"]["val_all"]["mean"] == [pytest.approx(
+        sum(per_seed) / 2)]
+    with Image.open(tmp_path / "study" / "study_curves.png") as png:
+        assert png.size[0] > 800
 
     mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "study").glob("*/seed-*/last.pt")}
     again = snare_feat("study", "--train", folds / "train.json", "--val", folds / "val.json", "--store",
@@ -61,3 +68,22 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
                        "--views", "2", "--out", tmp_path / "study")  # the CLI re-reads the finished runs
     assert again.returncode == 0, again.stderr
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes and "match-2v" in again.stdout
+
+
+def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path) -> None:
+    out = tmp_path / "study"
+    common = ("study", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
+              "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5", "--views", "", "--out", out)
+    done = snare_feat(*common, "--variants", "match", "--json")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.splitlines()[-1])
+    assert list(result["variants"]) == ["magic", "match"]  # MAGiC is every row's reference, so it always runs
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["magic", "match"]
+    assert set(result["views_curve"]) == {"magic", "match"} and result["views"] == []
+    assert result["variants"]["match"]["val"]["all"]["vs_magic"] is not None
+    with Image.open(out / "study.png") as png:
+        assert png.size[0] > 800
+
+    wrong = snare_feat(*common, "--variants", "magic,no-such-row")
+    assert wrong.returncode != 0 and "--variants: no variant no-such-row" in wrong.stderr
+    assert len(wrong.stderr.strip().splitlines()) == 1
