@@ -201,8 +201,12 @@ def summarize_study(scores: dict[str, dict[str, list[dict[str, Any]]]], cfg: Stu
             for part in SPLITS:
                 values = [r[part] for r in runs if r[part] is not None]
                 ref = [r[part] for r in scores[REFERENCE][split] if r[part] is not None]
+                versus = None if variant.name == REFERENCE else welch(values, ref)
+                if versus is not None and part == "all":  # what a "not significant" here can still hide
+                    versus["detectable"] = detectable_difference(statistics.stdev(values), statistics.stdev(ref),
+                                                                 len(values), len(ref))
                 cell[part] = {"values": values, "mean": seed_mean(values), "std": seed_std(values),
-                              "vs_magic": None if variant.name == REFERENCE else welch(values, ref)}
+                              "vs_magic": versus}
             kinds = sorted({k for r in runs for k in r.get("kinds", {})})
             if kinds:
                 cell["kinds"] = {k: seed_mean([r["kinds"][k] for r in runs if k in r.get("kinds", {})]) for k in kinds}
@@ -230,6 +234,31 @@ def welch(values: list[float], reference: list[float]) -> dict[str, Any] | None:
     return {"diff": diff, "p": float(test.pvalue), "t": float(test.statistic), "ci95": [float(low), float(high)]}
 
 
+def detectable_difference(sd_a: float, sd_b: float, n_a: int, n_b: int, power: float = 0.8,
+                          alpha: float = 0.05, simulations: int = 4000) -> float | None:
+    """The smallest true difference of means that this Welch test (these seeds, this spread) finds with
+    p < alpha in `power` of repeated studies: a gap below it can be real and still come out "not significant".
+
+    Simulated (normal seeds, fixed random draws, scipy's own test), because the usual noncentral-t formula
+    overstates the power of Welch's test with 2-5 seeds by several points."""
+    import numpy as np
+    from scipy import optimize, stats
+
+    se = math.sqrt(sd_a**2 / n_a + sd_b**2 / n_b)
+    if se == 0:
+        return None
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((simulations, n_a)) * sd_a, rng.standard_normal((simulations, n_b)) * sd_b
+
+    def shortfall(diff: float) -> float:
+        return float((stats.ttest_ind(a + diff, b, axis=1, equal_var=False).pvalue < alpha).mean()) - power
+
+    high = 4 * se
+    while shortfall(high) < 0:
+        high *= 2
+    return float(optimize.brentq(shortfall, 0.0, high, xtol=se * 1e-3))
+
+
 def format_study(result: dict[str, Any]) -> str:
     """The table: one row per variant, mean +- std (%) per split, and vs MAGiC on all per split (diff, 95 % CI,
     p). Val also chose each run's best epoch, so test is the split without selection bias."""
@@ -242,6 +271,13 @@ def format_study(result: dict[str, Any]) -> str:
         cells = "".join(" | " + " ".join(_pm(row[s][p]) for p in SPLITS) for s in splits)
         versus = "".join(f" | {_versus(row[s]['all']['vs_magic']):<35}" for s in splits)
         lines.append(f"{name:<18}{cells}{versus}".rstrip())
+    for split in splits:
+        gaps = [row[split]["all"]["vs_magic"].get("detectable") for row in result["variants"].values()
+                if row[split]["all"]["vs_magic"]]
+        gaps = [g for g in gaps if g is not None]
+        if gaps:
+            lines.append(f"{split}: with these seeds a true gap to MAGiC is found (p < 0.05, 80 % power) only from "
+                         f"{100 * min(gaps):.1f} to {100 * max(gaps):.1f} points on, depending on the row's spread")
     kinds = sorted({k for row in result["variants"].values() for s in splits for k in row[s].get("kinds", {})})
     if kinds:
         split = splits[-1]

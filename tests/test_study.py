@@ -50,6 +50,8 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
     assert set(result["views_curve"]["magic"]) == {"2", "all"}
     table = format_study(result)
     assert "no-view-context" in table and "p = " in table and "per kind of description" in table
+    assert "80 % power" in table and all(row["val"]["all"]["vs_magic"] is None or "detectable" in
+                                         row["val"]["all"]["vs_magic"] for row in result["variants"].values())
     saved = json.loads((tmp_path / "study" / "study.json").read_text())
     assert saved["variants"]["match"]["val"]["all"]["values"] == result["variants"]["match"]["val"]["all"]["values"]
     with Image.open(tmp_path / "study" / "study.png") as png:
@@ -87,3 +89,20 @@ def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path)
     wrong = snare_feat(*common, "--variants", "magic,no-such-row")
     assert wrong.returncode != 0 and "--variants: no variant no-such-row" in wrong.stderr
     assert len(wrong.stderr.strip().splitlines()) == 1
+
+
+def test_detectable_difference_is_found_four_times_in_five() -> None:
+    """Simulated studies with the true gap set to `detectable`: Welch's test says p < 0.05 in about 80 % of them
+    (independent draws from the ones it was found with)."""
+    import numpy as np
+
+    from magic_model.study import detectable_difference
+
+    rng = np.random.default_rng(0)
+    for sd_a, sd_b, n in ((0.024, 0.024, 5), (0.02, 0.035, 3), (0.03, 0.03, 10)):
+        gap = detectable_difference(sd_a, sd_b, n, n)
+        a = rng.normal(gap, sd_a, size=(20000, n))
+        b = rng.normal(0.0, sd_b, size=(20000, n))
+        found = (stats.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
+        assert found == pytest.approx(0.8, abs=0.02), (sd_a, sd_b, n, gap, found)
+    assert detectable_difference(0.024, 0.024, 42, 42) < detectable_difference(0.024, 0.024, 5, 5) / 3
