@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from snare_features.errors import SnareFeatError
 from snare_features.producers.synth.language import differing
 from snare_features.producers.synth.shapes import Attrs
 from snare_features.store import FeatureStore
@@ -150,4 +151,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (SnareFeatError, OSError, KeyError, ValueError) as error:  # one line, not a traceback
+        raise SystemExit(f"probe: {error}") from None

@@ -2,11 +2,16 @@
 
 import dataclasses
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 from magic_model.demo import DemoConfig, run_demo
 from magic_model.rundir import read_config, read_metrics
 from snare_features.store import FeatureStore
 from snare_features.store.summary import verify_store
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
@@ -40,3 +45,13 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
         run = tmp_path / "demo" / "runs" / model
         assert [r["epoch"] for r in read_metrics(run) if "val_all" in r][-1] == 2
         assert read_config(run)["config"]["encoder"] == changed["encoder_key"]
+
+    probe = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "probe.py"), "--benchmark",
+                            str(tmp_path / "demo" / "benchmark"), "--store", changed["store"], "--encoder",
+                            changed["encoder_key"], "--json",
+                            str(tmp_path / "probe.json")], capture_output=True, text=True, timeout=300)
+    assert probe.returncode == 0, probe.stderr  # the feature probe reads a real demo's benchmark and store
+    rows = {r["probe"]: r for r in json.loads((tmp_path / "probe.json").read_text())}
+    assert {"image: colour", "image pair: taller", "image view 0: side"} <= set(rows)
+    assert any(name.startswith("text tokens: ") for name in rows) and "held-out acc" in probe.stdout
+    assert all(r["accuracy"] is None or 0 <= r["accuracy"] <= 1 for r in rows.values())
