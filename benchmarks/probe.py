@@ -127,10 +127,10 @@ def main() -> None:
     parser.add_argument("--encoder", default=None)
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = parser.parse_args()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     objects = json.loads((args.benchmark / "objects.json").read_text())
     group = FeatureStore(args.store).group(args.encoder)
-    ids = [i for i in objects if i in set(group.object_ids())]
+    stored = set(group.object_ids())
+    ids = [i for i in objects if i in stored]
     images = group.read_images(ids).astype(np.float32)
 
     def read(texts: list[str]) -> tuple[dict, dict]:

@@ -203,8 +203,8 @@ def summarize_study(scores: dict[str, dict[str, list[dict[str, Any]]]], cfg: Stu
                 ref = [r[part] for r in scores[REFERENCE][split] if r[part] is not None]
                 versus = None if variant.name == REFERENCE else welch(values, ref)
                 if versus is not None and part == "all":  # what a "not significant" here can still hide
-                    versus["detectable"] = detectable_difference(statistics.stdev(values), statistics.stdev(ref),
-                                                                 len(values), len(ref))
+                    versus["detectable"] = detectable_difference(seed_std(values), seed_std(ref), len(values),
+                                                                 len(ref))
                 cell[part] = {"values": values, "mean": seed_mean(values), "std": seed_std(values),
                               "vs_magic": versus}
             kinds = sorted({k for r in runs for k in r.get("kinds", {})})
@@ -343,6 +343,7 @@ def plot_learning_curves(curves: dict[str, Any], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     from magic_model.plots import save_figure
 
@@ -361,8 +362,6 @@ def plot_learning_curves(curves: dict[str, Any], path: Path) -> None:
     ax_val.axhline(50, color="grey", linestyle=":", linewidth=1)
     ax_val.set(xlabel="epoch", ylabel="val accuracy, all (%)", title="validation (mean \u00b1 std over seeds)")
     ax_loss.set(xlabel="epoch", ylabel="training loss", title="training loss")
-    from matplotlib.ticker import MaxNLocator
-
     for ax in (ax_val, ax_loss):
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
