@@ -62,30 +62,22 @@ def on_interrupt(hint: str) -> None:
 def main() -> None:
     """Console-script entry point. Every failure exits non-zero with one line and no traceback: our own
     errors and OS errors (disk full, read-only store) 1, usage errors 2, Ctrl-C 130 with what was kept."""
-    from snare_features.errors import SnareFeatError
+    from snare_features import interrupts
 
     # Ctrl-C stops zarr's event loop mid-read; the abandoned coroutines' warnings say nothing to a user.
     warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
     warnings.showwarning = _one_line_warning
+    interrupts.install()
     try:
         code = get_app()(args=expand_multi_values(sys.argv[1:]), standalone_mode=False)
-    except SnareFeatError as err:
-        typer.echo(f"error: {err}", err=True)
-        raise SystemExit(1) from None
     except typer.Exit as done:
         code = done.exit_code
-    except typer.TyperException as err:  # usage errors: typer's (vendored) click exceptions
-        show = getattr(err, "show", None)
-        if show is not None:
-            show()
-        else:
-            typer.echo(f"error: {err}", err=True)
-        raise SystemExit(getattr(err, "exit_code", 2)) from None
     except (typer.Abort, KeyboardInterrupt):
         code = 130
-    except OSError as err:
-        typer.echo(f"error: {describe_os_error(err)}", err=True)
-        raise SystemExit(1) from None
+    except BaseException as err:
+        if not interrupts.received():
+            _fail(err)
+        code = 130  # a library turned the interrupt into another error (an extension's ImportError)
     if code == 130:  # typer turns KeyboardInterrupt into exit code 130
         typer.echo(f"interrupted: {_INTERRUPT_HINT[0]}", err=True)
         sys.stdout.flush()
@@ -94,6 +86,26 @@ def main() -> None:
         # own tracebacks after this line. What is on disk is consistent at any instant (markers, atomic files).
         os._exit(130)
     raise SystemExit(code if isinstance(code, int) else 0)
+
+
+def _fail(err: BaseException) -> None:
+    """Exit for an error that is not an interrupt: one line (1 ours or the OS's, 2 usage), else re-raise."""
+    from snare_features.errors import SnareFeatError
+
+    if isinstance(err, SnareFeatError):
+        typer.echo(f"error: {err}", err=True)
+        raise SystemExit(1) from None
+    if isinstance(err, typer.TyperException):  # usage errors: typer's (vendored) click exceptions
+        show = getattr(err, "show", None)
+        if show is not None:
+            show()
+        else:
+            typer.echo(f"error: {err}", err=True)
+        raise SystemExit(getattr(err, "exit_code", 2)) from None
+    if isinstance(err, OSError):
+        typer.echo(f"error: {describe_os_error(err)}", err=True)
+        raise SystemExit(1) from None
+    raise err
 
 
 def _one_line_warning(message: Warning | str, category: type[Warning], *_: object, **__: object) -> None:

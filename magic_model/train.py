@@ -45,6 +45,7 @@ from magic_model.rundir import (
 )
 from snare_features.errors import BadInputError, TrainingError
 from snare_features.fileio import remove_stale_temps
+from snare_features.interrupts import check as check_interrupt
 
 CHECK_EVERY = 32  # steps between reads of the losses from the device (each read waits for it)
 
@@ -131,6 +132,7 @@ def train_epoch(
     start = time.perf_counter()
     steps_before = 0
     for step in range(n_batches):
+        check_interrupt()  # a Ctrl-C that a library swallowed stops training here
         t0 = time.perf_counter()
         batch = next(batches)
         data_seconds += time.perf_counter() - t0
@@ -287,6 +289,7 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
             "best": best,
         })
         plot_curves(history, run / CURVES)
+        check_interrupt()  # matplotlib's first import can swallow a Ctrl-C
         if progress and stats is not None:
             tqdm.write(f"epoch {epoch}/{cfg.epochs}  loss {stats.loss:.4f}  train acc {stats.accuracy:.3f}  "
                        f"val all {val['all']:.3f}  ({stats.samples / stats.seconds:.0f} samples/s)")

@@ -21,6 +21,7 @@ import fsspec
 from tqdm.auto import tqdm
 
 from snare_features.errors import BadInputError
+from snare_features.interrupts import check as check_interrupt
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -99,11 +100,13 @@ class DaskMapper:
             with tqdm(total=len(items), desc=self.desc, unit="task", disable=not self.progress) as bar:
                 if not self.ordered:
                     for _, result in stream:
+                        check_interrupt()
                         bar.update(1)
                         yield result
                     return
                 results: dict[int, R] = {}
                 for index, result in stream:
+                    check_interrupt()
                     results[index] = result
                     bar.update(1)
             yield from (results[i] for i in range(len(items)))

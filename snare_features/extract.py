@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 
 from snare_features.encoders import Encoder, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError, StoreError
+from snare_features.interrupts import check as check_interrupt
 from snare_features.jobs import GroupRef, JobResult, ObjectJob, TextJob, object_jobs, run_job, text_jobs
 from snare_features.sources import ViewSource, annotation_objects, annotation_texts, load_annotations
 from snare_features.store import DEFAULT_STORE, DTYPES, FeatureStore, GroupReader, GroupSpec, GroupWriter, UnitPlan
@@ -190,6 +191,7 @@ def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None, mapper: Mapp
             stream = (mapper or map)(fn, jobs)
             try:
                 for result in stream:
+                    check_interrupt()
                     result.raise_error()
                     results.append(result)
                     if result.kind == "text":

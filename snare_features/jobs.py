@@ -22,6 +22,7 @@ import torch
 from snare_features.decode import Decoded, Decoder
 from snare_features.encoders import Encoder, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError, SnareFeatError, StoreError
+from snare_features.interrupts import check as check_interrupt
 from snare_features.sources import ViewSource
 from snare_features.store import FeatureStore, GroupWriter, UnitPlan
 
@@ -203,6 +204,7 @@ def encode_object_units(encoder: Encoder, group: GroupWriter, plans: Sequence[Un
             group.write_objects(buf.plan, buf.image, buf.bad)
 
     def flush() -> None:
+        check_interrupt()  # between forward batches: a Ctrl-C a library swallowed stops here
         if not pending:
             return
         feats = encoder.encode_images(torch.cat([t for _, _, t in pending]))

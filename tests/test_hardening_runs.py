@@ -8,6 +8,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -124,6 +125,46 @@ def test_case5_ctrl_c_during_train_exits_130_and_says_how_to_resume(tiny_store, 
     assert err.rstrip().splitlines()[-1] == (f"interrupted: finished epochs are kept in {run}; continue with "
                                              f"`snare-feat train --resume {run}`")
     assert 1 <= len(read_metrics(run)) < 200 and not (run / ".lock").exists()
+
+
+# What matplotlib's first import (after epoch 1, the moment the test above signals) did to a Ctrl-C in
+# stress runs of that test: 1 in ~110 became `ImportError: initialization failed` (an extension's init cut
+# short; a traceback, then a hang or an abort at exit: the CI failure), 1 in ~250 vanished (training went on).
+# An audit hook on that import delivers a real SIGINT there and does what the library did, every time.
+INTERRUPTED_IMPORT = """
+import signal, sys
+from cli.app import main
+
+fate = sys.argv.pop(1)
+
+def at_import(event, args, fired=[]):
+    if event == "import" and args[0] == "matplotlib" and not fired:
+        fired.append(True)
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt as interrupt:
+            if fate == "converted":
+                raise ImportError("initialization failed") from interrupt
+
+sys.addaudithook(at_import)
+main()
+"""
+
+
+@pytest.mark.parametrize("fate", ["swallowed", "converted"])
+def test_case5_a_ctrl_c_that_a_library_swallows_or_converts_still_exits_130(tiny_store, tmp_path: Path,
+                                                                            fate: str) -> None:
+    run = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-c", INTERRUPTED_IMPORT, fate, "train", "--train", str(tiny_store.train), "--val",
+         str(tiny_store.val), "--store", str(tiny_store.store_path), "--epochs", "30", "--batch-size", "32",
+         "--no-progress", "--out", str(run)],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=interruptible)
+    assert result.returncode == 130, result.stderr[-2000:]
+    assert result.stderr.rstrip().splitlines()[-1] == (
+        f"interrupted: finished epochs are kept in {run}; continue with `snare-feat train --resume {run}`")
+    assert len(read_metrics(run)) == 1 and not (run / ".lock").exists()  # stopped right after epoch 1
 
 
 # -- 7: non-finite input and loss ------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from snare_features.fileio import atomic_write
+from snare_features.interrupts import check as check_interrupt
 
 if TYPE_CHECKING:
     import trimesh
@@ -303,6 +304,7 @@ def render_one(
 
 def _render_item(item: tuple[str, Path], out: Path, size: int, force: bool, backend: str) -> RenderResult:
     object_id, path = item
+    check_interrupt()  # sequential rendering: a Ctrl-C a library swallowed (an extension's import) stops here
     return render_one(path, out, size=size, force=force, object_id=object_id, backend=backend)
 
 

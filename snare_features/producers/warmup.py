@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 
 from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.fileio import atomic_write
+from snare_features.interrupts import check as check_interrupt
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
 
@@ -78,6 +79,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     torch.manual_seed(cfg.seed + RANDOM_INIT_SEED)
     bar = tqdm(range(cfg.steps), desc="contrastive warm-up", disable=not progress)
     for _ in bar:
+        check_interrupt()
         pick = torch.from_numpy(rng.choice(len(texts), size=min(cfg.batch_size, len(texts)), replace=False))
         view = torch.from_numpy(rng.integers(0, len(cfg.views), size=(2, len(pick))))
         batch = torch.cat([images[target_rows[pick], view[0]], images[distractor_rows[pick], view[1]]])

@@ -17,6 +17,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from snare_features.fileio import atomic_write
+from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.folds import SynthObject, make_benchmark
 from snare_features.producers.synth.shapes import CATEGORIES, build_mesh
 
@@ -71,6 +72,7 @@ def synthesize(
     meshes.mkdir(parents=True, exist_ok=True)
     (out / "folds").mkdir(exist_ok=True)
     for obj in tqdm(objects, desc="meshes", unit="obj", disable=not progress):
+        check_interrupt()
         atomic_write(meshes / f"{obj.object_id}.ply", build_mesh(obj.attrs).export(file_type="ply"))
     dump_json(out / "objects.json", {o.object_id: object_record(o) for o in objects})
     for split in ("train", "val"):
