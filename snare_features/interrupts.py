@@ -2,9 +2,10 @@
 
 Python raises KeyboardInterrupt wherever the main thread happens to be when SIGINT lands, and a library can
 turn it into something else or swallow it: a C extension interrupted while it imports reports
-`ImportError: initialization failed`, a `__del__` or a fallback `except` drops it. Measured on the train
-loop, 1 random Ctrl-C in ~110 hit matplotlib's first import after epoch 1 (a traceback, then a hang or an
-abort at interpreter exit) and 1 in ~250 was swallowed there (training went on for all its epochs).
+`ImportError: initialization failed`, a `__del__` or a fallback `except` drops it. Measured on `train`:
+of ~190 Ctrl-Cs sent right after epoch 1 (when matplotlib is first imported, on a loaded machine), 2 became
+that ImportError (a traceback, then a hang or an abort at interpreter exit); of 250 sent at random during
+that import and plot alone, 1 was swallowed (training would have gone on for all its epochs).
 
 So the console script counts every SIGINT (`install`), long loops call `check()` at safe points (which
 raises the interrupt again if a library swallowed it), and any error that ends a command after a SIGINT is

@@ -127,9 +127,9 @@ def test_case5_ctrl_c_during_train_exits_130_and_says_how_to_resume(tiny_store, 
     assert 1 <= len(read_metrics(run)) < 200 and not (run / ".lock").exists()
 
 
-# What matplotlib's first import (after epoch 1, the moment the test above signals) did to a Ctrl-C in
-# stress runs of that test: 1 in ~110 became `ImportError: initialization failed` (an extension's init cut
-# short; a traceback, then a hang or an abort at exit: the CI failure), 1 in ~250 vanished (training went on).
+# What matplotlib's first import (after epoch 1, the moment the test above signals) did to a Ctrl-C: in ~190
+# stress runs of that test 2 became `ImportError: initialization failed` (an extension's init cut short; a
+# traceback, then a hang or an abort at exit: the CI failure); of 250 during that import alone 1 vanished.
 # An audit hook on that import delivers a real SIGINT there and does what the library did, every time.
 INTERRUPTED_IMPORT = """
 import signal, sys
