@@ -104,6 +104,12 @@ def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> TinyStore:
 SNARE_FEAT = Path(sys.executable).with_name("snare-feat")  # the installed console script
 
 
+def unit_markers(store: Path, kind: str) -> list[Path]:
+    """The finished units' markers of every group of `store` (a writer's hidden temp marker is not one;
+    pathlib's glob would match it)."""
+    return sorted(p for p in Path(store).glob(f"_units/*/{kind}/*.json") if not p.name.startswith("."))
+
+
 def interruptible() -> None:
     """`preexec_fn` of a console script that a test Ctrl-Cs: SIGINT at its default, so Python installs its
     KeyboardInterrupt handler even when the suite itself runs with SIGINT ignored (a `cmd &` of a shell without

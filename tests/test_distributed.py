@@ -22,6 +22,7 @@ import numpy as np
 import psutil
 import pytest
 import torch
+from conftest import unit_markers
 from PIL import Image
 
 from snare_features import cluster as dist
@@ -219,7 +220,7 @@ def worker_running_unit(client: Any, unit: int) -> str | None:
 
 
 def markers(store: str, kind: str = "object") -> int:
-    return len(list(Path(store).glob(f"_units/*/{kind}/*.json")))
+    return len(unit_markers(Path(store), kind))
 
 
 # -- tests ---------------------------------------------------------------------------------------------

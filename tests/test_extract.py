@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, SNARE, make_screenshots, tiny_spec
+from conftest import ROOT, SNARE, make_screenshots, tiny_spec, unit_markers
 from PIL import Image
 
 from snare_features.encoders import load_encoder
@@ -169,7 +169,7 @@ def writer(tmp_path: Path, store: str) -> subprocess.Popen:
 
 
 def markers(store: Path) -> list[Path]:
-    return sorted(store.glob("_units/*/object/*.json"))
+    return unit_markers(store, "object")
 
 
 def test_kill_9_then_rerun_equals_clean_run_without_redoing_units(tmp_path):

@@ -16,7 +16,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import ROOT, SNARE, TINY_CONFIG, interruptible, make_screenshots, one_line_error, snare_feat, tiny_spec
+from conftest import (
+    ROOT,
+    SNARE,
+    TINY_CONFIG,
+    interruptible,
+    make_screenshots,
+    one_line_error,
+    snare_feat,
+    tiny_spec,
+    unit_markers,
+)
 
 from snare_features.errors import BadInputError
 from snare_features.extract import ExtractConfig, run_extract
@@ -199,7 +209,7 @@ def test_case5_ctrl_c_during_extract_exits_130_and_says_how_to_resume(tmp_path: 
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
         preexec_fn=interruptible)
     deadline = time.time() + 120
-    while not list(store.glob("_units/*/text/*.json")) and proc.poll() is None and time.time() < deadline:
+    while not unit_markers(store, "text") and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     assert proc.poll() is None, "the command ended before the test could interrupt it"
     proc.send_signal(signal.SIGINT)
@@ -208,6 +218,19 @@ def test_case5_ctrl_c_during_extract_exits_130_and_says_how_to_resume(tmp_path: 
     assert err.rstrip().splitlines()[-1] == f"interrupted: finished units are kept in {store}; run the same " \
                                             "command again to resume"
     assert 0 < len(FeatureStore(store).group().texts()) < 9260  # it was stopped mid-way, the finished part kept
+
+
+def test_a_writers_hidden_temp_marker_is_not_taken_for_a_finished_unit(tmp_path: Path) -> None:
+    """A marker is written to a hidden temp (".N.json.tmp-PID-TID.json", then renamed); a listing sees it, so
+    a reader beside the writer (or the test above, which waited for a marker and once caught a temp one that
+    the Ctrl-C then removed) read it as a marker: half written, the whole store was "not a valid marker"."""
+    cfg = config(tmp_path)
+    run_extract(cfg)
+    marker = unit_markers(Path(cfg.store), "text")[0]
+    before = FeatureStore(cfg.store).group().texts()
+    (marker.parent / f".{marker.name}.tmp-999999-1.json").write_text('{"unit": ')  # caught mid-write
+    assert unit_markers(Path(cfg.store), "text")[0] == marker
+    assert FeatureStore(cfg.store).group().texts() == before and before
 
 
 def test_case5_usage_and_input_errors_exit_non_zero(tmp_path: Path) -> None:

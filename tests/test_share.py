@@ -20,7 +20,16 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from conftest import ROOT, SNARE_FEAT, TINY_CONFIG, make_screenshots, one_line_error, snare_feat, tiny_spec
+from conftest import (
+    ROOT,
+    SNARE_FEAT,
+    TINY_CONFIG,
+    make_screenshots,
+    one_line_error,
+    snare_feat,
+    tiny_spec,
+    unit_markers,
+)
 
 from snare_features.encoder_record import encoder_spec, file_sha256, load_group_encoder
 from snare_features.errors import BadInputError
@@ -145,7 +154,7 @@ print(json.dumps(run_extract(cfg).as_dict()))
 
 
 def markers(store: Path, kind: str = "object") -> list[Path]:
-    return sorted(store.glob(f"_units/*/{kind}/*.json"))
+    return unit_markers(store, kind)
 
 
 def root_doc(store: Path) -> dict:

@@ -69,8 +69,9 @@ class GroupReader:
         """Units with a marker (finished or released) by index."""
         if refresh or kind not in self._units:
             fs, folder = self.store.fs, self._marker_dir(kind)
-            try:  # one listing (an object store: one request per 1000 markers)
-                paths = sorted(p for p in fs.ls(folder, detail=False) if p.endswith(".json"))
+            try:  # one listing (an object store: one request per 1000 markers); a writer's hidden temp
+                paths = sorted(p for p in fs.ls(folder, detail=False)  # marker (".N.json.tmp-...") is not one
+                               if p.endswith(".json") and not p.rsplit("/", 1)[-1].startswith("."))
             except FileNotFoundError:
                 paths = []
             snapped = None if refresh else self._snapshot_units(kind, paths)
