@@ -29,6 +29,11 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}-{threading.get_ident()}{path.suffix}")
 
 
+def is_temp(name: str) -> bool:
+    """Whether a file name is one of `temp_path`'s (a write not yet renamed into place): listings skip it."""
+    return name.startswith(".") and TEMP_MARK in name
+
+
 def atomic_write(path: str | Path, data: bytes | Callable[[Path], Any]) -> Path:
     """Write `data` (bytes, or a function that writes the given temp path) to a temp file in the same
     folder, fsync it, then `os.replace` it over `path`: readers see the old file or the new one. The temp

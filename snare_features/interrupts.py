@@ -7,7 +7,7 @@ of ~190 Ctrl-Cs sent right after epoch 1 (when matplotlib is first imported, on 
 that ImportError (a traceback, then a hang or an abort at interpreter exit); of 250 sent at random during
 that import and plot alone, 1 was swallowed (training would have gone on for all its epochs).
 
-So the console script counts every SIGINT (`install`), long loops call `check()` at safe points (which
+So the console script remembers a SIGINT (`install`), long loops call `check()` at safe points (which
 raises the interrupt again if a library swallowed it), and any error that ends a command after a SIGINT is
 reported as the interrupt (`received`). Without `install` (a notebook, a dask worker) nothing changes.
 """
@@ -18,17 +18,17 @@ import signal
 import threading
 from types import FrameType
 
-_received = 0
+_received = False
 
 
 def _on_sigint(signum: int, frame: FrameType | None) -> None:
     global _received
-    _received += 1
+    _received = True
     raise KeyboardInterrupt
 
 
 def install() -> None:
-    """Count SIGINTs and raise KeyboardInterrupt as Python does. A SIGINT that is ignored (the process was
+    """Remember SIGINTs and raise KeyboardInterrupt as Python does. A SIGINT that is ignored (the process was
     started by `nohup` or `cmd &` without job control) or handled by someone else stays so."""
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         signal.signal(signal.SIGINT, _on_sigint)
@@ -36,7 +36,7 @@ def install() -> None:
 
 def received() -> bool:
     """Whether a SIGINT has come since `install`."""
-    return _received > 0
+    return _received
 
 
 def check() -> None:

@@ -20,6 +20,7 @@ from PIL import Image, ImageDraw
 
 from snare_features.encoders import EncoderSpec
 from snare_features.extract import ExtractConfig, run_extract
+from snare_features.fileio import is_temp
 from snare_features.sources import ViewSource
 
 # torchvision is imported above on purpose: some tests render with OSMesa in the pytest process, and
@@ -107,7 +108,7 @@ SNARE_FEAT = Path(sys.executable).with_name("snare-feat")  # the installed conso
 def unit_markers(store: Path, kind: str) -> list[Path]:
     """The finished units' markers of every group of `store` (a writer's hidden temp marker is not one;
     pathlib's glob would match it)."""
-    return sorted(p for p in Path(store).glob(f"_units/*/{kind}/*.json") if not p.name.startswith("."))
+    return sorted(p for p in Path(store).glob(f"_units/*/{kind}/*.json") if not is_temp(p.name))
 
 
 def interruptible() -> None:

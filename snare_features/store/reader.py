@@ -14,7 +14,7 @@ import numpy as np
 import zarr
 
 from snare_features.errors import BadInputError, MissingFeaturesError, StoreError
-from snare_features.fileio import lock_holder, parse_json
+from snare_features.fileio import is_temp, lock_holder, parse_json
 from snare_features.store.schema import ID_ARRAYS, KINDS, VALID_ARRAYS, TextFeatures, Unit, views_spec
 
 if TYPE_CHECKING:
@@ -69,9 +69,9 @@ class GroupReader:
         """Units with a marker (finished or released) by index."""
         if refresh or kind not in self._units:
             fs, folder = self.store.fs, self._marker_dir(kind)
-            try:  # one listing (an object store: one request per 1000 markers); a writer's hidden temp
-                paths = sorted(p for p in fs.ls(folder, detail=False)  # marker (".N.json.tmp-...") is not one
-                               if p.endswith(".json") and not p.rsplit("/", 1)[-1].startswith("."))
+            try:  # one listing (an object store: one request per 1000 markers); a marker being written is not one
+                paths = sorted(p for p in fs.ls(folder, detail=False)
+                               if p.endswith(".json") and not is_temp(p.rsplit("/", 1)[-1]))
             except FileNotFoundError:
                 paths = []
             snapped = None if refresh else self._snapshot_units(kind, paths)
