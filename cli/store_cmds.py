@@ -132,6 +132,8 @@ def extract(
     typer.echo(f"encoder group {info['encoder_key']} in {store}: {info['objects_encoded']} objects encoded, "
                f"{info['objects_skipped']} already stored, {info['objects_bad']} bad; {info['texts_encoded']} "
                f"texts encoded, {info['texts_skipped']} already stored ({info['images_per_s']} images/s)", err=True)
+    for device, counts in summary.devices.items():
+        typer.echo(f"  on {device}: {counts['objects']} objects, {counts['texts']} texts", err=True)
     for object_id, reason in summary.bad.items():
         typer.echo(f"  bad object {object_id}: {reason}", err=True)
     if json_out:
@@ -215,6 +217,9 @@ def info(store: StoreOpt = DEFAULT_STORE,
                    f"x tokens {g['max_tokens']} x {g['text_width']}  | {g['dtype']}, "
                    f"{g['bytes_on_disk'] / 2**20:.1f} MiB, bad objects {g['n_bad_objects']}, "
                    f"{'complete' if g['complete'] else 'INCOMPLETE (' + g['resume'] + ')'}")
+        if g["extracted_on"]:
+            typer.echo("  extracted on: " + "; ".join(f"{device}: {c['objects']} objects, {c['texts']} texts"
+                                                      for device, c in g["extracted_on"].items()))
         if g["n_bad_objects"]:
             typer.echo(f"  {g['n_bad_objects']} bad object(s), left out (`snare-feat verify` names them): fix their "
                        "files, then rerun the extract command with --retry-bad to encode them and nothing else")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -73,6 +73,7 @@ class ExtractSummary:
     images: int = 0
     seconds: float = 0.0
     bad: dict[str, str] = field(default_factory=dict)
+    devices: dict[str, dict[str, int]] = field(default_factory=dict)  # where the units were encoded, and how many
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -201,6 +202,9 @@ def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None, mapper: Mapp
                 getattr(stream, "close", lambda: None)()  # a cluster cancels (and drains) what is left
         if cfg.force or cfg.retry_bad:
             group.finish_force()  # every unit is written: nothing is left to resume
+        summary.devices = encoded_on(results)
+        if summary.devices:
+            group.record_extraction(summary.devices)
     summary.texts_encoded = n_texts
     summary.texts_truncated = sum(r.truncated for r in results)
     if summary.texts_truncated:
@@ -214,6 +218,15 @@ def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None, mapper: Mapp
     summary.images = summary.objects_encoded * group.n_views
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def encoded_on(results: Sequence[JobResult]) -> dict[str, dict[str, int]]:
+    """Objects and texts encoded per device (one line per worker device, `runtime.describe_device`)."""
+    devices: dict[str, dict[str, int]] = {}
+    for r in results:
+        counts = devices.setdefault(r.device or "unknown", {"objects": 0, "texts": 0})
+        counts["objects" if r.kind == "object" else "texts"] += r.rows - (len(r.bad) if r.kind == "object" else 0)
+    return devices
 
 
 def _decode_workers(cfg: ExtractConfig, encoder: Encoder) -> int:

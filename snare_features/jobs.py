@@ -23,6 +23,7 @@ from snare_features.decode import Decoded, Decoder
 from snare_features.encoders import Encoder, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError, SnareFeatError, StoreError
 from snare_features.interrupts import check as check_interrupt
+from snare_features.runtime import describe_device
 from snare_features.sources import ViewSource
 from snare_features.store import FeatureStore, GroupWriter, UnitPlan
 
@@ -79,6 +80,7 @@ class JobResult:
     bad: dict[str, str] = field(default_factory=dict)
     error: SnareFeatError | None = None  # a user-facing error, its type and fields kept when pickled; not retried
     pid: int = 0
+    device: str = ""  # where the worker encoded (runtime.describe_device): info's "extracted on"
 
     def raise_error(self) -> None:
         """Raise the user error a job returned (returned rather than raised, so dask does not retry it), as the
@@ -119,6 +121,7 @@ def run_job(job: TextJob | ObjectJob, encoder: Encoder | None = None,
     result = JobResult(kind, [p.unit for p in job.plans], pid=os.getpid())
     try:
         encoder, group = _open(job.ref, encoder)
+        result.device = describe_device(encoder.device)
         if isinstance(job, TextJob):
             result.truncated = encode_text_units(encoder, group, job.plans)
         else:

@@ -139,3 +139,20 @@ def device_record() -> dict[str, str | None]:
     if torch.cuda.is_available():
         record["gpu"] = torch.cuda.get_device_name(0)
     return record
+
+
+def describe_device(device: object) -> str:
+    """One line naming where this process computes, for records a person reads (`info`, an extract's summary):
+    e.g. "cuda:0 (NVIDIA H100 80GB HBM3; CUDA_VISIBLE_DEVICES=2)" or "cpu (2 threads)"."""
+    import torch
+
+    device = torch.device(device)  # type: ignore[arg-type]
+    if device.type == "cuda" and torch.cuda.is_available():
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        mask = os.environ.get(VISIBLE)
+        where = f"; {VISIBLE}={mask}" if mask is not None else ""
+        return f"cuda:{index} ({torch.cuda.get_device_name(index)}{where})"
+    if device.type == "cpu":
+        threads = torch.get_num_threads()
+        return f"cpu ({threads} thread{'' if threads == 1 else 's'})"
+    return str(device)

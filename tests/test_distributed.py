@@ -441,3 +441,17 @@ def test_local_and_cluster_runs_call_the_same_job_function(data, reference, clus
     assert counts(local) == counts(on_cluster) == counts(reference[1])
     assert_same_store(str(tmp_path / "local.zarr"), reference[0])
     assert_same_store(str(tmp_path / "cluster.zarr"), reference[0])
+
+
+def test_info_names_the_device_each_cluster_worker_encoded_on(data, cluster, tmp_path):
+    """Issue 20: the store records where its features were computed (per worker device), and `info` shows it."""
+    from snare_features.runtime import describe_device
+    from snare_features.store.summary import describe_group
+
+    store = f"file://{tmp_path}/features.zarr"
+    summary = run_extract_dask(config(data, store), cluster.scheduler.address)
+    on_workers = set(cluster.run(describe_device, "cpu").values())
+    assert set(summary.devices) <= on_workers and summary.devices
+    assert sum(c["objects"] for c in summary.devices.values()) == N_OBJECTS
+    assert sum(c["texts"] for c in summary.devices.values()) == N_OBJECTS
+    assert describe_group(FeatureStore(store).group())["extracted_on"] == summary.devices

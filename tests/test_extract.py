@@ -371,3 +371,30 @@ def test_no_caller_branches_on_an_error_messages_text() -> None:
              for path in sorted((ROOT / folder).rglob("*.py"))
              for i, line in enumerate(path.read_text().splitlines(), 1) if pattern.search(line)]
     assert found == []
+
+
+def test_each_run_records_the_device_it_encoded_on_and_info_shows_the_totals(tmp_path):
+    """Issue 20 item 2: which device computed the features is part of the store's record (newest runs kept)."""
+    from snare_features.runtime import describe_device
+    from snare_features.store.summary import describe_group
+
+    first = config(tmp_path)
+    first.annotations = [annotations_file(tmp_path / "part.json", IDS[:10])]
+    run_extract(first)
+    summary = run_extract(config(tmp_path))
+    here = describe_device("cpu")
+    assert summary.devices == {here: {"objects": 14, "texts": 14}}
+    group = FeatureStore(tmp_path / "s.zarr").group()
+    assert [e["devices"] for e in group.attrs["extractions"]] == [{here: {"objects": 10, "texts": 9}},
+                                                                  {here: {"objects": 14, "texts": 14}}]
+    assert describe_group(group)["extracted_on"] == {here: {"objects": 24, "texts": 23}}
+    out = snare_feat("info", "--store", str(tmp_path / "s.zarr"))
+    assert out.returncode == 0 and f"extracted on: {here}: 24 objects, 23 texts" in out.stdout
+
+
+@pytest.mark.parametrize("raw", [["junk"], {"devices": 3}, [{"devices": {"gpu\x1b[2J": {"objects": 1}}}],
+                                 [{"devices": {"cpu": {"objects": -1, "evil": "x"}}}]])
+def test_an_unreadable_extractions_record_is_named_so_not_shown_as_fact(raw):
+    from snare_features.store.summary import extracted_on
+
+    assert set(extracted_on(raw)) == {"unreadable record"}

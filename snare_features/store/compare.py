@@ -33,14 +33,14 @@ import numpy as np
 
 from snare_features.errors import BadInputError, StoreError
 from snare_features.store import FeatureStore, GroupReader
-from snare_features.store.schema import views_spec
+from snare_features.store.schema import EXTRACTIONS, views_spec
 
 DEFAULT_TOLERANCE = 0.01
 WORST = 5
 BLOCK = 1024  # objects (or texts) read and compared at a time
 _KEY = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:+-]*")  # a group key: no '/', not starting with '.' or '_'
 # Group attributes that describe the layout of rows, not the encoder: never reported as differences.
-_LAYOUT_ATTRS = frozenset({"created", "object_unit_rows", "text_unit_rows", "n_views"})
+_LAYOUT_ATTRS = frozenset({"created", "object_unit_rows", "text_unit_rows", "n_views", EXTRACTIONS})
 # Record fields listed first (the ones that decide what a feature is), then the rest by name.
 _FIRST = ("source", "model", "model_name", "pretrained", "pretrained_sha256", "pretrained_url", "weights_hash",
           "precision", "dtype", "views", "text_tokens", "identity.preprocess", "identity.features")

@@ -25,6 +25,8 @@ DEMO_STORE = "demo_out/features.zarr"  # where `snare-feat demo` (make demo) wri
 CHUNK_BYTES = 1 << 20  # training reads decode whole chunks: >= 1 MiB each
 KINDS = ("object", "text")
 DTYPES = ("float16", "float32")
+EXTRACTIONS = "extractions"  # attribute: where each extract run encoded (device -> objects, texts), newest last
+MAX_EXTRACTIONS = 20  # the attribute keeps the newest runs only
 LEGACY_SOURCE = "SNARE release"  # attribute `source` of a group import-legacy wrote (SNARE's released features)
 ID_ARRAYS = {"object": "object_id", "text": "text"}
 # Per-row validity, written with each unit's data just before its marker: True where the row is finished and

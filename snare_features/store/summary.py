@@ -11,7 +11,7 @@ from snare_features.errors import ChunkError, StoreError
 from snare_features.fileio import lock_holder
 from snare_features.store.feature_store import FeatureStore
 from snare_features.store.reader import GroupReader
-from snare_features.store.schema import KINDS, LEGACY_SOURCE, VALID_ARRAYS
+from snare_features.store.schema import EXTRACTIONS, KINDS, LEGACY_SOURCE, VALID_ARRAYS
 
 IMAGE_ARRAYS = ("object_id", "image")
 TEXT_ARRAYS = ("text", "text_tokens", "text_length", "text_token_id", "text_pooled")
@@ -44,7 +44,26 @@ def describe_group(group: GroupReader) -> dict[str, Any]:
         "weights_hash": group.attrs.get("weights_hash"),
         "validity_arrays": group.has_validity(),
         "consolidated": group.store.consolidated,
+        "extracted_on": extracted_on(group.attrs.get(EXTRACTIONS)),
     }
+
+
+def extracted_on(raw: Any) -> dict[str, dict[str, int]]:
+    """Objects and texts encoded per device over the group's recorded extract runs. The attribute is untrusted
+    (a store may come from anyone): entries that are not {device: {"objects": n, "texts": n}} are counted
+    under "unreadable record" instead of being shown as if they were facts."""
+    totals: dict[str, dict[str, int]] = {}
+    for entry in raw if isinstance(raw, list) else ([] if raw is None else [raw]):
+        devices = entry.get("devices") if isinstance(entry, dict) else None
+        if not isinstance(devices, dict):
+            devices = {"unreadable record": {}}
+        for device, counts in devices.items():
+            ok = isinstance(device, str) and device.isprintable() and isinstance(counts, dict) and all(
+                k in ("objects", "texts") and type(v) is int and v >= 0 for k, v in counts.items())
+            into = totals.setdefault(device[:200] if ok else "unreadable record", {"objects": 0, "texts": 0})
+            for k, v in (counts.items() if ok else ()):
+                into[k] += v
+    return totals
 
 
 def describe_store(store: FeatureStore) -> list[dict[str, Any]]:

@@ -36,7 +36,9 @@ from snare_features.fileio import parse_json
 from snare_features.store import metadata
 from snare_features.store.reader import GroupReader
 from snare_features.store.schema import (
+    EXTRACTIONS,
     KINDS,
+    MAX_EXTRACTIONS,
     VALID_ARRAYS,
     WRITE_CONFIG,
     TextFeatures,
@@ -150,6 +152,17 @@ class GroupWriter(GroupReader):
     def finish_force(self) -> None:
         if self.store.fs.exists(self._force_path()):
             self.store.fs.rm(self._force_path())
+
+    def record_extraction(self, devices: Mapping[str, Mapping[str, int]]) -> None:
+        """Append this run's devices (device -> objects and texts it encoded) to the group's `extractions`
+        attribute, which `info` shows: which GPU or CPU computed the features. Keeps the newest runs only; an
+        unreadable earlier value (attributes are untrusted) is replaced, not extended."""
+        past = self.zgroup.attrs.get(EXTRACTIONS)
+        past = past if isinstance(past, list) else []
+        entry = {"finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 "devices": {str(d): {k: int(v) for k, v in c.items()} for d, c in devices.items()}}
+        self.zgroup.attrs[EXTRACTIONS] = [*past[-(MAX_EXTRACTIONS - 1):], entry]
+        self.attrs = dict(self.zgroup.attrs)
 
     # -- planning ----------------------------------------------------------------------------------
     def plan(self, kind: str, ids: Sequence[str], force: bool = False, retry_bad: bool = False
