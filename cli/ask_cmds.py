@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from cli.app import app
-from cli.train_cmds import DeviceOpt, JsonOpt, PrecisionOpt, RunDir
+from cli.options import DeviceOpt, JsonOpt, PrecisionOpt, RunDir
 
 ObjectOpt = Annotated[list[str] | None, typer.Option("--object", help=(
     "The photos of one object: a folder (every PNG/JPEG in it, sorted), a quoted glob ('shots/a/*.jpg') or one "

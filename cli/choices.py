@@ -4,7 +4,6 @@ and lists the valid ones in `--help` and in the error; and the small parsers the
 from __future__ import annotations
 
 from enum import Enum
-from pathlib import Path
 
 from magic_model.registry import MODELS
 from snare_features.devices import DEVICE_FORMS, PRECISIONS
@@ -69,11 +68,6 @@ def check_gpus(value: str | None) -> str | None:
 
 GPUS_HELP = ("With --parallel / --cluster local:N: which of the visible GPUs the local workers share, e.g. 0,2 "
              "(worker i gets GPU i mod G; default: all). Workers of a cluster started elsewhere keep theirs.")
-
-
-def absolute(path: str | Path) -> str:
-    """Local paths become absolute (a run must work from any folder); fsspec URLs stay as given."""
-    return str(path) if "://" in str(path) else str(Path(path).resolve())
 
 
 def parse_seeds(spec: str) -> list[int]:

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from cli.app import app, on_interrupt
-from cli.train_cmds import DeviceOpt, PrecisionOpt
+from cli.options import DeviceOpt, PrecisionOpt
 from magic_model.demo import DemoConfig
 
 _DEFAULT = DemoConfig()  # the built-in default, shown in --help

@@ -9,9 +9,9 @@ from typing import Annotated
 import typer
 
 from cli.app import app, on_interrupt
-from cli.choices import GPUS_HELP, DataOrder, absolute, check_gpus, parse_seeds
-from cli.train_cmds import DeviceOpt, PrecisionOpt
-from magic_model.config import DEFAULT_STORE
+from cli.choices import DataOrder, parse_seeds
+from cli.options import DeviceOpt, GpusOpt, PrecisionOpt, StoreOpt
+from magic_model.config import DEFAULT_STORE, absolute
 
 
 @app.command("study")
@@ -22,7 +22,7 @@ def study_cmd(
     seeds: Annotated[str, typer.Option(help="Seeds A-B; every trained variant runs each seed.")] = "0-4",
     test: Annotated[Path | None, typer.Option(help="A labelled test file, scored with each best checkpoint.")
                     ] = None,
-    store: Annotated[str, typer.Option(help="Feature store: a local path or an fsspec URL.")] = DEFAULT_STORE,
+    store: StoreOpt = DEFAULT_STORE,
     encoder: Annotated[str | None, typer.Option(help="Encoder group key; optional if the store has one.")] = None,
     epochs: Annotated[int | None, typer.Option(min=1, help="Epochs of every trained run (default: each recipe's).")
                       ] = None,
@@ -37,7 +37,7 @@ def study_cmd(
         help="Spread the runs over dask: 'local:N' worker processes or a scheduler address.")] = None,
     parallel: Annotated[int | None, typer.Option(min=1, help="Train N runs side by side on this machine's device."
                                                  )] = None,
-    gpus: Annotated[str | None, typer.Option(help=GPUS_HELP, callback=check_gpus)] = None,
+    gpus: GpusOpt = None,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print only study.json's content, as JSON.")] = False,

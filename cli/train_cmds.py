@@ -12,30 +12,11 @@ from typing import Annotated, Any
 import typer
 
 from cli.app import app, on_interrupt
-from cli.choices import (
-    GPUS_HELP,
-    MODEL_HELP,
-    DataOrder,
-    ModelName,
-    Precision,
-    PredictionFormat,
-    Split,
-    absolute,
-    check_device,
-    check_gpus,
-    parse_seeds,
-)
-from magic_model.config import DEFAULT_STORE, EVAL_VIEW_DRAWS
+from cli.choices import MODEL_HELP, DataOrder, ModelName, PredictionFormat, Split, parse_seeds
+from cli.options import DeviceOpt, GpusOpt, JsonOpt, PrecisionOpt, RunDir, StoreOpt
+from magic_model.config import DEFAULT_STORE, EVAL_VIEW_DRAWS, absolute
 from magic_model.hparams import MagicConfig
-
-RunDir = Annotated[Path, typer.Argument(help="A run directory written by `snare-feat train --out`.")]
-DeviceOpt = Annotated[str, typer.Option(help="auto (a GPU when there is one) | cpu | cuda | cuda:N.",
-                                        callback=check_device)]
-PrecisionOpt = Annotated[Precision | None, typer.Option(help=(
-    "Autocast precision (weights, optimizer, loss and metrics stay fp32; fp16 adds loss scaling). Default: bf16 on "
-    "CUDA, fp32 on CPU (bf16 autocast is about 1.4x faster on CPUs with bf16 instructions, measured on this "
-    "project's 2-core AVX512-BF16 machine, but a CPU run's numbers then depend on the thread count)."))]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result, as one JSON line (for scripts).")]
+from magic_model.registry import model_entry
 
 
 def _accuracy_line(name: str, acc: dict[str, Any]) -> str:
@@ -45,42 +26,17 @@ def _accuracy_line(name: str, acc: dict[str, Any]) -> str:
     return f"{name:<12} visual {pct(acc['visual'])}  blind {pct(acc['blind'])}  all {pct(acc['all'])}"
 
 
-# `train` options as TrainConfig fields: what `--resume` compares with the run's config.
-_RESUME_FIELDS: dict[str, tuple[str, Any]] = {
-    "train": ("train", absolute), "val": ("val", absolute), "store": ("store", absolute),
-    "encoder": ("encoder", None), "model": ("model", lambda m: m.value),
-    "no_object_context": ("object_context", lambda v: not v), "no_view_context": ("view_context", lambda v: not v),
-    "views": ("views", None), "objects": ("objects", None), "epochs": ("epochs", None),
-    "batch_size": ("batch_size", None), "lr": ("lr", None), "warmup_steps": ("warmup_steps", None),
-    "view_mask": ("view_mask", None), "lang_mask": ("lang_mask", None), "dropout": ("dropout", None),
-    "seed": ("seed", None), "data_order": ("data_order", lambda o: o.value), "device": ("device", None),
-    "precision": ("precision", lambda p: p.value if p else None),
-}
-
-
-def _model_options(no_object_context: bool, no_view_context: bool, view_mask: float | None,
-                   lang_mask: float | None, dropout: float | None) -> dict[str, Any]:
-    """The model options given on the command line; the rest take the model's defaults."""
-    given = {"object_context": False if no_object_context else None, "view_context": False if no_view_context else None,
-             "view_mask": view_mask, "lang_mask": lang_mask, "dropout": dropout}
-    return {k: v for k, v in given.items() if v is not None}
-
-
 def _given_options(ctx: typer.Context, values: dict[str, Any]) -> dict[str, Any]:
-    """Options typed on the command line together with --resume, as config fields; --out and --seeds
-    name a new run, so they cannot go with --resume."""
+    """Options typed on the command line together with --resume, as config fields (`resume_changes`); --out and
+    --seeds name a new run, so they cannot go with --resume."""
+    from magic_model.config import resume_changes
     from snare_features.errors import BadInputError
 
     given = [n for n in ctx.params if getattr(ctx.get_parameter_source(n), "name", "") == "COMMANDLINE"]
     for name in ("out", "seeds"):
         if name in given:
             raise BadInputError(f"--{name} starts a new run; --resume continues {values['resume']} where it is")
-    changes = {}
-    for name in given:
-        if name in _RESUME_FIELDS:
-            field, convert = _RESUME_FIELDS[name]
-            changes[field] = convert(values[name]) if convert else values[name]
-    return changes
+    return resume_changes({name: values[name] for name in given})
 
 
 def _report_training(result: dict[str, Any], json_out: bool) -> None:
@@ -109,7 +65,7 @@ def train_cmd(
     val: Annotated[
         Path | None, typer.Option(help="Validation annotation file, evaluated every epoch.")
     ] = None,
-    store: Annotated[str, typer.Option(help="Feature store: a local path or an fsspec URL.")] = DEFAULT_STORE,
+    store: StoreOpt = DEFAULT_STORE,
     encoder: Annotated[
         str | None, typer.Option(help="Encoder group key; optional if the store has one.")
     ] = None,
@@ -164,7 +120,7 @@ def train_cmd(
     parallel: Annotated[int | None, typer.Option(min=1, help=(
         "Seed sweeps: train N seeds side by side on this machine's device (N processes sharing the GPU, or the "
         "CPU's cores split N ways); each seed's metrics equal training it alone with the same threads."))] = None,
-    gpus: Annotated[str | None, typer.Option(help=GPUS_HELP, callback=check_gpus)] = None,
+    gpus: GpusOpt = None,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
@@ -195,7 +151,7 @@ def train_cmd(
     A resumed run keeps the options in its config.json; only --epochs may change (more epochs). One
     process writes a run directory at a time.
     """
-    from magic_model.config import TrainConfig
+    from magic_model.config import TrainConfig, model_options
     from magic_model.sweep import is_sweep, resume_sweep, sweep
     from magic_model.train import resume as resume_run
     from magic_model.train import train as train_run
@@ -215,7 +171,7 @@ def train_cmd(
         return
     on_interrupt(f"finished epochs are kept in {out}; continue with `snare-feat train --resume {out}`")
     model = model.value
-    if (train is None and model != "zero-shot") or val is None or out is None:
+    if (train is None and model_entry(model).trains) or val is None or out is None:
         raise BadInputError("train needs --train FILE --val FILE --out RUN_DIR (or --resume RUN_DIR)")
     if seed is not None and seeds is not None:
         raise BadInputError("give --seed S or --seeds A-B, not both")
@@ -226,7 +182,8 @@ def train_cmd(
         store=absolute(store),
         encoder=encoder,
         model=model,
-        options=_model_options(no_object_context, no_view_context, view_mask, lang_mask, dropout),
+        options=model_options(no_object_context=no_object_context, no_view_context=no_view_context,
+                              view_mask=view_mask, lang_mask=lang_mask, dropout=dropout),
         views=views,
         objects=objects,
         epochs=epochs,

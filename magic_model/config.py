@@ -6,11 +6,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
 from typing import Any
 
-from magic_model.hparams import option_names
-from magic_model.registry import model_entry
+from magic_model.registry import DEFAULT_MODEL, model_entry
 from snare_features.devices import check_device, check_precision
 from snare_features.errors import BadInputError
 from snare_features.store import DEFAULT_STORE
@@ -36,7 +38,7 @@ class TrainConfig:
     out: str
     store: str = DEFAULT_STORE
     encoder: str | None = None
-    model: str = "magic"
+    model: str = DEFAULT_MODEL
     options: dict[str, Any] = field(default_factory=dict)  # the model's hyper-parameters (its config's fields)
     views: int | None = None
     objects: int = 2
@@ -59,14 +61,13 @@ class TrainConfig:
         check the values (the model's config checks its own)."""
         entry = model_entry(self.model)
         recipe = {k: v for k, v in entry.recipe.items() if getattr(self, k) is None}
-        defaults = entry.config_class()
-        options = {name: getattr(defaults, name) for name in option_names(entry.config_class)} | self.options
+        options = entry.default_options() | self.options
         options = json.loads(json.dumps(options))  # as config.json holds them (tuples are lists)
         entry.config({}, options)  # unknown options and out-of-range values are refused here
         cfg = dataclasses.replace(self, **recipe, options=options)
         if cfg.batch_size < 1 or cfg.eval_batch_size < 1:
             raise BadInputError("--batch-size must be at least 1")
-        if cfg.model != "zero-shot" and cfg.epochs < 1:
+        if entry.trains and cfg.epochs < 1:
             raise BadInputError(f"--epochs {cfg.epochs}: a {cfg.model} run trains for at least 1 epoch")
         if cfg.epochs < 0 or cfg.warmup_steps < 0:
             raise BadInputError("--epochs and --warmup-steps must not be negative")
@@ -74,7 +75,7 @@ class TrainConfig:
             raise BadInputError(f"--views {cfg.views}: at least 1 view per object")
         if cfg.objects < 2:
             raise BadInputError(f"--objects {cfg.objects}: need at least 2 candidate objects")
-        if cfg.model != "zero-shot" and not (math.isfinite(cfg.lr) and cfg.lr > 0):
+        if entry.trains and not (math.isfinite(cfg.lr) and cfg.lr > 0):
             raise BadInputError(f"--lr {cfg.lr}: must be a positive finite number")
         if not (math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0):
             raise BadInputError(f"weight_decay {cfg.weight_decay}: must be a finite number >= 0")
@@ -135,8 +136,8 @@ def _moved_options(values: dict[str, Any], where: str) -> dict[str, Any]:
     legacy = {k: values[k] for k in _LEGACY_OPTIONS if k in values}
     if not legacy:
         return values
-    model = values.get("model", "magic")
-    names = option_names(model_entry(model).config_class) if isinstance(model, str) else []
+    model = values.get("model", DEFAULT_MODEL)
+    names = model_entry(model).option_names if isinstance(model, str) else []
     stray = [k for k, v in legacy.items() if k not in names and v != _LEGACY_OPTIONS[k]]
     if stray:
         raise BadInputError(f"{where}: {', '.join(stray)} are not options of model {model!r}")
@@ -155,3 +156,44 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "bool": (bool,),
     "dict[str, Any]": (dict,),
 }
+
+
+def absolute(path: str | Path) -> str:
+    """Local paths become absolute (a run must work from any folder); fsspec URLs stay as given."""
+    return str(path) if "://" in str(path) else str(Path(path).resolve())
+
+
+def model_options(*, no_object_context: bool = False, no_view_context: bool = False, view_mask: float | None = None,
+                  lang_mask: float | None = None, dropout: float | None = None) -> dict[str, Any]:
+    """The model options that `train`'s flags give (`--no-object-context` is `object_context = False`, a value
+    left out is None); the rest take the model's defaults."""
+    given = {"object_context": False if no_object_context else None, "view_context": False if no_view_context else None,
+             "view_mask": view_mask, "lang_mask": lang_mask, "dropout": dropout}
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def _plain(value: Any) -> Any:
+    return value.value if isinstance(value, Enum) else value
+
+
+# `train`'s options (by their parameter names) as TrainConfig fields or model options: what `--resume` compares
+# with the run's config. Options not here (--out, --seeds, --progress ...) are not part of a run's config.
+RESUME_OPTIONS: dict[str, tuple[str, Callable[[Any], Any]]] = {
+    "train": ("train", absolute), "val": ("val", absolute), "store": ("store", absolute),
+    "encoder": ("encoder", _plain), "model": ("model", _plain),
+    "no_object_context": ("object_context", lambda v: not v), "no_view_context": ("view_context", lambda v: not v),
+    **{name: (name, _plain) for name in ("views", "objects", "epochs", "batch_size", "lr", "warmup_steps", "view_mask",
+                                         "lang_mask", "dropout", "seed", "data_order", "device", "precision")},
+}
+
+
+def resume_changes(given: dict[str, Any]) -> dict[str, Any]:
+    """`train` options given again with `--resume` (`{parameter name: value}`, Enums or plain values) as the config
+    fields and model options they set, for `TrainConfig.with_changes`; options that are not part of a run's
+    config are left out."""
+    changes = {}
+    for name, value in given.items():
+        if name in RESUME_OPTIONS:
+            field_name, convert = RESUME_OPTIONS[name]
+            changes[field_name] = convert(value)
+    return changes

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from magic_model.config import TrainConfig
+from magic_model.registry import model_entry
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, claim_folder, made_by
 from snare_features.store.schema import DEMO_STORE
@@ -162,7 +163,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             encoder=summary.encoder_key,
             model=model,
             epochs=cfg.epochs,
-            warmup_steps=cfg.lr_warmup_steps if model == "magic" else 0,
+            warmup_steps=cfg.lr_warmup_steps if model_entry(model).warms_up else 0,
             seed=cfg.seed,
             device=cfg.device,
             precision=cfg.precision,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -13,17 +12,8 @@ from torch import nn
 from magic_model.config import TrainConfig
 from magic_model.data import SnareDataset, open_split
 from magic_model.device import autocast, resolve_device, resolve_precision
-from magic_model.models import build_model
-from magic_model.rundir import (
-    BEST,
-    CONFIG,
-    REFERENCE_LAYER_FORMAT,
-    check_trained_encoder,
-    fraction,
-    load_checkpoint,
-    load_weights,
-    read_config,
-)
+from magic_model.run import Run
+from magic_model.rundir import BEST, fraction
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, output_file
 
@@ -73,19 +63,9 @@ def accuracy(model: nn.Module, dataset: SnareDataset, batch_size: int, precision
 
 def load_run_model(run_dir: str | Path, checkpoint: str = BEST, device: str = "cpu") -> tuple[TrainConfig, nn.Module]:
     """The run's config and its model, on `device`, with the weights of `checkpoint` (best validation by
-    default)."""
-    run = Path(run_dir)
-    info = read_config(run)
-    cfg = TrainConfig.from_dict(info["config"], str(run / CONFIG)).resolved()
-    model = build_model(cfg.model, **info["dims"], **cfg.options)
-    state = load_checkpoint(run / checkpoint)
-    check_trained_encoder(state, info, run / checkpoint)
-    if cfg.model == "magic" and state.get("format", 0) < REFERENCE_LAYER_FORMAT:
-        warnings.warn(f"{run / checkpoint}: predates the authors' encoder layer (format {state.get('format', 0)}); "
-                      "its weights load unchanged and evaluate the same (the layers differed in training dropout "
-                      "only), but it was trained with the older recipe", stacklevel=2)
-    load_weights(model, state, run / checkpoint)
-    return cfg, model.to(resolve_device(device)).eval()
+    default): `Run.load_model`."""
+    run = Run.open(run_dir)
+    return run.config, run.load_model(checkpoint, device)
 
 
 def run_dataset(cfg: TrainConfig, annotations: str | Path, objects: int | None = None,

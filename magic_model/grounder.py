@@ -41,7 +41,7 @@ import torch
 from PIL import Image, ImageOps
 
 from magic_model.device import autocast, resolve_device, resolve_precision
-from magic_model.rundir import BEST, read_config
+from magic_model.rundir import BEST
 from snare_features.decode import preprocess_sizes
 from snare_features.errors import BadInputError, LockedError, NoStoreError, SnareFeatError, StoreError
 from snare_features.fileio import atomic_write, open_regular, output_file, read_bytes
@@ -233,17 +233,18 @@ class Grounder:
         (default: the run's, resolved for the device; the encoder keeps its group's). `pretrained`: where the
         encoder's weights are now, when they moved (checked against the group's record and identity key).
         `cache`: a feature store for encoded photos (see the module docstring)."""
-        from magic_model.evaluate import load_run_model
+        from magic_model.run import Run
         from snare_features.encoder_record import load_group_encoder
 
         run = Path(run_dir)
-        info = read_config(run)
+        opened = Run.open(run)  # config.json, read once
+        info = opened.info
         if not (run / checkpoint).is_file():
             raise BadInputError(f"{run}: no {checkpoint} (the best checkpoint): the run has not finished an epoch; "
                                 f"finish it with `snare-feat train --resume {run}`, or give a finished run")
         group = _run_group(run, info, cache)
         dev = resolve_device(device)
-        cfg, model = load_run_model(run, checkpoint, device=str(dev))
+        cfg, model = opened.config, opened.load_model(checkpoint, device=str(dev))
         precision = resolve_precision(precision or cfg.precision, dev)
         try:
             encoder = load_group_encoder(group, pretrained=pretrained, device=str(dev))

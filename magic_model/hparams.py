@@ -1,9 +1,11 @@
-"""Each model's hyper-parameters, declared once, with their checks. Torch-free, so the command line can read
-the names and defaults without loading a model. The defaults are the authors' code (REFERENCE.md 3 and 4)."""
+"""Each model's hyper-parameters, declared once, with their checks; the registry (`magic_model.registry`) says
+which of them a run may set. Torch-free, so the command line can read the names and defaults without loading a
+model. The defaults are the authors' code: MAGiC's rcorona/magic_snare (branch pointe,
+vlg/snare-master/models/transformer.py), MATCH's the SNARE repository's (snaredataset/snare)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 from snare_features.errors import BadInputError
 
@@ -43,7 +45,7 @@ class MagicConfig:
 
 @dataclass(frozen=True)
 class MatchConfig:
-    """MATCH hyper-parameters (REFERENCE.md section 4): `[img; lang] -> 512 -> 256 -> 1`."""
+    """MATCH hyper-parameters (SNARE's baseline): `[img; lang] -> 512 -> 256 -> 1`."""
 
     image_dim: int = 512
     embed_dim: int = 512
@@ -67,11 +69,3 @@ class ZeroShotConfig:
                 f"zero-shot needs image and pooled text embeddings of one size (CLIP's joint space); "
                 f"the store has image_dim={self.image_dim}, pooled text dim={self.embed_dim}"
             )
-
-
-DIMS = ("image_dim", "text_width", "embed_dim")  # what the store decides, never a training option
-
-
-def option_names(config_class: type) -> list[str]:
-    """The hyper-parameters of a model config that a run may set (its fields but the input sizes)."""
-    return [f.name for f in fields(config_class) if f.name not in DIMS]

@@ -28,9 +28,8 @@ LOCK = ".lock"
 
 
 CHECKPOINT_FORMAT = 2  # bump when what a checkpoint holds (or the model that wrote it) changes
-# Format 2: MAGiC's encoder is the authors' layer (no dropout on the attention output, layers initialised one by
-# one). Earlier MAGiC weights load into it unchanged and evaluate the same (the layers differ in training only).
-REFERENCE_LAYER_FORMAT = 2
+# Which formats a model's runs can go on training from is the registry's (`ModelEntry.layer_change`): format 2 is
+# MAGiC's change to the authors' encoder layer.
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
@@ -55,6 +54,9 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
                             f"{str(err).splitlines()[0][:200] if str(err) else ''})") from None
     if not isinstance(state, dict) or "model" not in state:
         raise BadInputError(f"{path}: not a snare-feat checkpoint (no model weights in it)")
+    found = state.get("format", 0)
+    if isinstance(found, bool) or not isinstance(found, int):
+        raise BadInputError(f"{path}: checkpoint format {str(found)[:40]!r} is not a whole number")
     return state
 
 

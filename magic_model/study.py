@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from magic_model.config import TrainConfig
+from magic_model.registry import model_entry
 from magic_model.sweep import Mapper, seed_mean, seed_std, train_one
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, claim_folder, read_json
@@ -26,6 +27,7 @@ STUDY, FIGURE, CURVES_FIGURE = "study.json", "study.png", "study_curves.png"
 CURVE_KEYS = ("val_all", "train_loss", "train_acc")
 KINDS_FILE = "kinds.json"  # beside an annotation file: {split name: [kind of each entry]} (synthetic benchmarks)
 REFERENCE = "magic"
+VIEWS_MODELS = ("magic", "match")  # the fewer-views study's models: rows <model>-<k>v
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,7 @@ def study_variants(views: Sequence[int] = (1, 2, 4), only: Sequence[str] | None 
         Variant("zero-shot", "zero-shot", seeded=False),
     ]
     for k in views:
-        rows += [Variant(f"magic-{k}v", "magic", views=k), Variant(f"match-{k}v", "match", views=k)]
+        rows += [Variant(f"{model}-{k}v", model, views=k) for model in VIEWS_MODELS]
     if only is None:
         return rows
     unknown = sorted(set(only) - {v.name for v in rows})
@@ -82,7 +84,7 @@ class StudyConfig:
         runs = []
         for variant in self.variants():
             base = replace(self.base, model=variant.model, options=dict(variant.options), views=variant.views,
-                           warmup_steps=self.base.warmup_steps if variant.model == "magic" else None)
+                           warmup_steps=self.base.warmup_steps if model_entry(variant.model).warms_up else None)
             if not variant.seeded:
                 runs.append((variant, replace(base, seed=0, epochs=None, out=str(out / variant.name))))
                 continue
@@ -212,7 +214,7 @@ def summarize_study(scores: dict[str, dict[str, list[dict[str, Any]]]], cfg: Stu
             rows[variant.name][split] = cell
     views = sorted({v.views for v in variants if v.views is not None})
     curve = {m: {str(k): rows[f"{m}-{k}v"]["val"]["all"] for k in views if f"{m}-{k}v" in rows}
-             | {"all": rows[m]["val"]["all"]} for m in ("magic", "match") if m in rows}
+             | {"all": rows[m]["val"]["all"]} for m in VIEWS_MODELS if m in rows}
     return {"variants": rows, "seeds": list(cfg.seeds), "views": views, "views_curve": curve, "n_views": n_views,
             "train": cfg.base.train, "val": cfg.base.val, "test": cfg.test, "store": cfg.base.store,
             "encoder": cfg.base.encoder, "epochs": cfg.base.epochs}
@@ -317,7 +319,7 @@ def plot_study(result: dict[str, Any], path: Path) -> None:
     views = result["views"]
     every = result.get("n_views", 8)
     ks = [*views, every]
-    for colour, model in (("tab:blue", "magic"), ("tab:orange", "match")):
+    for colour, model in zip(("tab:blue", "tab:orange"), VIEWS_MODELS, strict=True):
         for split, style in zip(splits, ("-", "--"), strict=False):
             points = [(k, rows[f"{model}-{k}v"]) for k in views if f"{model}-{k}v" in rows]
             points += [(every, rows[model])] if model in rows else []

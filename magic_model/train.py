@@ -23,23 +23,20 @@ from magic_model.config import TrainConfig
 from magic_model.data import SnareDataset, open_split
 from magic_model.device import autocast, grad_scaler, resolve_device, resolve_precision, to_cpu
 from magic_model.evaluate import accuracy
-from magic_model.models import build_model, n_parameters
+from magic_model.models import n_parameters
 from magic_model.models.layers import smoothed_cross_entropy
 from magic_model.plots import plot_curves
 from magic_model.registry import model_entry
+from magic_model.run import Run
 from magic_model.rundir import (
     BEST,
     CONFIG,
     CURVES,
     LAST,
     METRICS,
-    REFERENCE_LAYER_FORMAT,
     append_metrics,
-    check_trained_encoder,
-    load_checkpoint,
     load_weights,
     lock_run,
-    read_config,
     save_checkpoint,
     summarize,
     truncate_metrics,
@@ -175,7 +172,7 @@ def train(config: TrainConfig, *, progress: bool = True, stop_after: int | None 
     with lock_run(run):
         if (run / METRICS).exists() or (run / LAST).exists() or (run / CONFIG).exists():
             raise BadInputError(f"{run}: already holds a run; continue it with `snare-feat train --resume {run}`")
-        return fit(run, cfg, resuming=False, progress=progress, stop_after=stop_after)
+        return fit(run, cfg, recorded=None, progress=progress, stop_after=stop_after)
 
 
 def resume(run_dir: str | Path, *, progress: bool = True, stop_after: int | None = None,
@@ -186,24 +183,25 @@ def resume(run_dir: str | Path, *, progress: bool = True, stop_after: int | None
     (config.json is updated and the summary's `changed` says so); any other difference is refused."""
     run = Path(run_dir)
     with lock_run(run):
-        info = read_config(run)
-        cfg = TrainConfig.from_dict(info["config"], str(run / CONFIG)).resolved()
-        cfg, changed = cfg.with_changes(changes or {}, str(run / CONFIG))  # recorded by fit, once it accepts the run
-        summary = fit(run, cfg, resuming=True, progress=progress, stop_after=stop_after)
+        recorded = Run.open(run)
+        cfg, changed = recorded.config.with_changes(changes or {}, str(run / CONFIG))  # fit records them, once it
+        summary = fit(run, cfg, recorded=recorded, progress=progress, stop_after=stop_after)  # accepts the run
     return {**summary, "changed": changed} if changed else summary
 
 
-def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_after: int | None) -> dict[str, Any]:
-    """The loop, top to bottom (the caller holds the run lock)."""
+def fit(run: Path, cfg: TrainConfig, *, recorded: Run | None, progress: bool, stop_after: int | None
+        ) -> dict[str, Any]:
+    """The loop, top to bottom (the caller holds the run lock); `recorded`: the run being resumed, as opened."""
+    resuming, entry = recorded is not None, model_entry(cfg.model)
     remove_stale_temps(run)  # checkpoints a kill -9 left half-written
 
     # data, then the seeded model, optimizer and scheduler: one fixed order for a new and a resumed run
     val_set = open_split(cfg.val, cfg.store, cfg.encoder, views=cfg.views, objects=cfg.objects, seed=cfg.eval_seed)
     train_set = None
-    if cfg.model != "zero-shot":
+    if entry.trains:
         train_set = open_split(cfg.train, cfg.store, val_set.encoder, views=cfg.views, objects=cfg.objects,
                                train=True, seed=cfg.seed, order=cfg.data_order)
-    model_entry(cfg.model).check_features(val_set.token_features, f"encoder group {val_set.encoder} of {cfg.store}")
+    entry.check_features(val_set.token_features, f"encoder group {val_set.encoder} of {cfg.store}")
     cfg = replace(cfg, encoder=val_set.encoder)
     dims = {"image_dim": val_set.image_dim, "text_width": val_set.text_width, "embed_dim": val_set.embed_dim}
     device = resolve_device(cfg.device)
@@ -212,11 +210,11 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
         if dataset is not None:
             dataset.to(device)
     torch.manual_seed(cfg.seed)  # every device's generator: dropout and masking draw on the model's device
-    model = build_model(cfg.model, **dims, **cfg.options).to(device)  # initialised on the CPU, as ever
+    model = entry.build(dims, cfg.options).to(device)  # initialised on the CPU, as ever
     optimizer, scheduler = make_optimizer(cfg, model) if train_set is not None else (None, None)
     scaler = grad_scaler(device, precision) if train_set is not None else None
-    if resuming and read_config(run)["dims"] != dims:
-        raise BadInputError(f"{run / CONFIG}: records input sizes {read_config(run)['dims']}, but encoder group "
+    if recorded is not None and recorded.dims != dims:
+        raise BadInputError(f"{run / CONFIG}: records input sizes {recorded.dims}, but encoder group "
                             f"{val_set.encoder} of {cfg.store} has {dims}; was config.json replaced?")
     session = {"device": str(device), "precision": precision, "torch": torch.__version__,
                **device_record(), "from_epoch": 0}  # where and how this call trains: a resumed run may move
@@ -229,15 +227,8 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
 
     # resume: the state after the last checkpointed epoch; metrics of later epochs are replayed
     epoch, best = 0, None
-    if resuming and (run / LAST).exists():
-        ckpt = load_checkpoint(run / LAST)
-        check_trained_encoder(ckpt, read_config(run), run / LAST)
-        if cfg.model == "magic" and ckpt.get("format", 0) < REFERENCE_LAYER_FORMAT:
-            raise BadInputError(
-                f"{run / LAST}: this MAGiC run predates the authors' encoder layer (checkpoint format "
-                f"{ckpt.get('format', 0)} < {REFERENCE_LAYER_FORMAT}): it trained with dropout on the attention "
-                "output and identical initial layers, so it cannot go on with this code; evaluate it as it is, "
-                "or train a new run with --out")
+    if recorded is not None and (run / LAST).exists():
+        ckpt = recorded.checkpoint(LAST, resuming=True)  # trained on this group, by this code's layers
         load_weights(model, ckpt, run / LAST)
         if optimizer is not None:
             optimizer.load_state_dict(ckpt["optimizer"])  # its state follows the parameters' device
@@ -251,10 +242,9 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
     history = truncate_metrics(run, epoch) if resuming else []
     if epoch > cfg.epochs:
         raise BadInputError(f"{run}: {epoch} epochs are done already, more than --epochs {cfg.epochs}")
-    if resuming:  # the checks passed: record this session and the options --resume changed (more epochs)
-        info = read_config(run)
-        write_config(run, {**info, "config": cfg.to_dict(),
-                           "sessions": [*info.get("sessions", []), {**session, "from_epoch": epoch}]})
+    if recorded is not None:  # the checks passed: record this session and the options --resume changed
+        write_config(run, {**recorded.info, "config": cfg.to_dict(),
+                           "sessions": [*recorded.info.get("sessions", []), {**session, "from_epoch": epoch}]})
 
     # epochs: train, validate, log, checkpoint (zero-shot: one evaluation, no training)
     last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, epoch + stop_after)
