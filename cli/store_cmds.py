@@ -3,27 +3,17 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated
 
 import typer
 
 from cli.app import app, on_interrupt
-from cli.choices import GPUS_HELP, Dtype, Precision, check_device, check_gpus
+from cli.choices import Dtype, Precision, check_device
+from cli.options import GpusOpt, StoreOpt
 from snare_features.sources import DEFAULT_MAX_PIXELS
 from snare_features.store.schema import DEFAULT_STORE
-
-if TYPE_CHECKING:
-    from snare_features.extract import ExtractConfig
-    from snare_features.store import GroupReader
-
-STORE_HELP = "Feature store: a local path or an fsspec URL."
-StoreOpt = Annotated[str, typer.Option("--store", help=STORE_HELP)]
-# extract's defaults; None in the signature tells an option given from one left out (--encoder takes the record's)
-EXTRACT_DEFAULTS = {"views": "6-13", "model": "ViT-B-32", "pretrained": "openai", "precision": "fp32",
-                    "dtype": "float16"}
 
 
 class ExportTo(str, Enum):
@@ -70,7 +60,7 @@ def extract(
              "every other row is left as it is.")] = False,
     cluster: Annotated[str | None, typer.Option(help="Run on dask: 'local:N' worker processes.")] = None,
     scheduler: Annotated[str | None, typer.Option(help="Run on an existing dask scheduler ADDRESS.")] = None,
-    gpus: Annotated[str | None, typer.Option(help=GPUS_HELP, callback=check_gpus)] = None,
+    gpus: GpusOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON summary as the last line.")] = False,
 ) -> None:
     """Encode views and annotations with open_clip once, into the shared feature store.
@@ -93,34 +83,23 @@ def extract(
 
       snare-feat extract --encoder KEY --annotations more.json --screenshots shots/ --store s3://bucket/f.zarr
     """
-    from snare_features.encoders import EncoderSpec
-    from snare_features.errors import BadInputError
-    from snare_features.extract import ExtractConfig, run_extract
-    from snare_features.sources import ViewSource, parse_views
+    from snare_features.extract import run_extract
+    from snare_features.extract_config import extract_config, extract_config_for_group, objects_left_out
 
     on_interrupt(f"finished units are kept in {store}; run the same command again to resume")
-    if screenshots and views_dir:
-        raise BadInputError("give one of --screenshots DIR or --views-dir DIR, not both")
-    if not (screenshots or views_dir or annotations):
-        raise BadInputError("nothing to encode: give --screenshots DIR (or --views-dir DIR) and/or --annotations FILE")
-    given = {"views": views, "model": model, "pretrained": pretrained,
-             "precision": precision.value if precision else None, "dtype": dtype.value if dtype else None}
-    common = dict(annotations=list(annotations or []), store=store, batch_size=batch_size, skip_bad=skip_bad,
-                  force=force, retry_bad=retry_bad, progress=not json_out)
+    given = dict(screenshots=screenshots, views_dir=views_dir, annotations=list(annotations or []), views=views,
+                 model=model, pretrained=pretrained, precision=precision.value if precision else None,
+                 dtype=dtype.value if dtype else None, device=device, max_pixels=max_pixels, batch_size=batch_size,
+                 workers=workers, skip_bad=skip_bad, force=force, retry_bad=retry_bad, progress=not json_out)
     loaded = None
     if encoder is not None:
-        cfg, loaded = _config_from_group(encoder, given, device, screenshots or views_dir,
-                                         "screenshots" if screenshots else "folder", max_pixels, common)
+        cfg, loaded = extract_config_for_group(store, encoder, **given)
+        missing = objects_left_out(cfg, encoder)
+        if missing:
+            typer.echo(f"note: {len(missing)} object(s) of the annotations are not in group {encoder} and are not "
+                       "encoded (no --screenshots / --views-dir given); their texts are", err=True)
     else:
-        opts = {k: v if v is not None else EXTRACT_DEFAULTS[k] for k, v in given.items()}
-        source = None
-        if screenshots or views_dir:
-            source = ViewSource(Path(screenshots or views_dir), parse_views(opts["views"]),
-                                "screenshots" if screenshots else "folder", max_pixels)
-        cfg = ExtractConfig(source=source, dtype=opts["dtype"], encoder=EncoderSpec(
-            opts["model"], opts["pretrained"], device, opts["precision"]), **common)
-    if workers is not None:
-        cfg.workers = workers
+        cfg = extract_config(store=store, **given)
     mapper = None
     if cluster or scheduler:
         from snare_features.cluster import DaskMapper
@@ -136,61 +115,6 @@ def extract(
         typer.echo(f"  bad object {object_id}: {reason}", err=True)
     if json_out:
         typer.echo(json.dumps(info))
-
-
-def _recorded_config_class() -> type:
-    from snare_features.extract import ExtractConfig
-
-    @dataclass
-    class RecordedExtract(ExtractConfig):
-        """An extract into an existing group: its views are the group's, with or without a views source
-        (annotations alone add texts to that very group)."""
-
-        recorded_views: tuple[int, ...] = ()
-
-        @property
-        def views(self) -> tuple[int, ...]:
-            return self.recorded_views
-
-    return RecordedExtract
-
-
-def _config_from_group(key: str, given: dict[str, Any], device: str, views_root: Path | None, layout: str,
-                       max_pixels: int, common: dict[str, Any]) -> tuple[ExtractConfig, Any]:
-    """`extract --encoder KEY`: the config and the loaded encoder of that group, from its record; an option that
-    contradicts the record is refused, --pretrained (a copy of the weights) and --model are checked."""
-    from snare_features.encoder_record import load_group_encoder
-    from snare_features.errors import BadInputError
-    from snare_features.sources import ViewSource, parse_views
-    from snare_features.store import FeatureStore, views_spec
-
-    group: GroupReader = FeatureStore(common["store"]).group(key)
-    attrs = group.attrs
-    recorded_views = tuple(int(v) for v in attrs.get("views") or ())
-    for option, value, recorded in (("views", given["views"], recorded_views),
-                                    ("precision", given["precision"], attrs.get("precision")),
-                                    ("dtype", given["dtype"], attrs.get("dtype"))):
-        if value is None:
-            continue
-        mine = tuple(parse_views(value)) if option == "views" else value
-        if mine != recorded:
-            shown = views_spec(recorded) if option == "views" else recorded
-            raise BadInputError(f"--{option} {value}: group {key} was made with --{option} {shown}; leave it out "
-                                "(--encoder takes it from the group)")
-    loaded = load_group_encoder(group, given["pretrained"], given["model"], device)
-    if views_root is None and common["annotations"]:
-        from snare_features.sources import annotation_objects, load_annotations
-
-        stored = group.rows("object")
-        missing = [o for o in annotation_objects([a for path in common["annotations"] for a in load_annotations(path)])
-                   if o not in stored]
-        if missing:
-            typer.echo(f"note: {len(missing)} object(s) of the annotations are not in group {key} and are not encoded "
-                       "(no --screenshots / --views-dir given); their texts are", err=True)
-    source = ViewSource(Path(views_root), recorded_views, layout, max_pixels) if views_root else None
-    cfg = _recorded_config_class()(source=source, dtype=str(attrs["dtype"]), encoder=loaded.spec,
-                                   recorded_views=recorded_views, **common)
-    return cfg, loaded
 
 
 @app.command()

@@ -46,6 +46,7 @@ class ExtractConfig:
     retry_bad: bool = False  # re-encode only the units holding rows recorded as bad (a fixed view file)
     unit_rows: dict[str, int] | None = None  # override chunk/unit lengths (tests, tuning)
     progress: bool = True
+    group_views: tuple[int, ...] | None = None  # an existing group's views: annotations alone add texts to it
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
@@ -54,9 +55,14 @@ class ExtractConfig:
             raise BadInputError(f"--batch-size {self.batch_size}: must be at least 1")
         if self.workers is not None and self.workers < 0:
             raise BadInputError(f"--workers {self.workers}: must be 0 (a decoding thread) or more")
+        if self.group_views is not None and self.source is not None and self.source.views != self.group_views:
+            raise BadInputError(f"--views {list(self.source.views)}: the group has views {list(self.group_views)}")
 
     @property
     def views(self) -> tuple[int, ...]:
+        """The group's views: those of the views source, or the existing group's (`group_views`)."""
+        if self.group_views is not None:
+            return self.group_views
         return self.source.views if self.source else ()
 
 

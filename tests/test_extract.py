@@ -371,3 +371,52 @@ def test_no_caller_branches_on_an_error_messages_text() -> None:
              for path in sorted((ROOT / folder).rglob("*.py"))
              for i, line in enumerate(path.read_text().splitlines(), 1) if pattern.search(line)]
     assert found == []
+
+
+def test_a_new_groups_config_takes_the_library_defaults_for_what_is_left_out(tmp_path):
+    from snare_features.encoders import EncoderSpec
+    from snare_features.extract_config import extract_config
+    from snare_features.sources import DEFAULT_VIEWS
+
+    cfg = extract_config(screenshots=tmp_path, store=str(tmp_path / "s.zarr"), workers=0)
+    assert cfg.encoder == EncoderSpec() and cfg.views == DEFAULT_VIEWS and cfg.dtype == ExtractConfig().dtype
+    assert cfg.source.layout == "screenshots" and cfg.workers == 0
+    mine = extract_config(views_dir=tmp_path, views="0,2", model="m.json", pretrained="none", precision="bf16",
+                          dtype="float32", device="cpu")
+    assert mine.encoder == EncoderSpec("m.json", "none", "cpu", "bf16") and mine.views == (0, 2)
+    assert mine.source.layout == "folder" and mine.dtype == "float32"
+    with pytest.raises(BadInputError, match="nothing to encode"):
+        extract_config()
+    with pytest.raises(BadInputError, match="not both"):
+        extract_config(screenshots=tmp_path, views_dir=tmp_path)
+
+
+def test_more_rows_for_a_group_from_python_with_nothing_but_its_key(tmp_path):
+    """What `extract --encoder KEY` does, called from a notebook: the group's record decides the encoder, the
+    views and the dtype; an option that contradicts it is refused; annotations alone add their texts only."""
+    from snare_features.extract_config import extract_config_for_group, objects_left_out
+
+    first = config(tmp_path)
+    first.annotations = [annotations_file(tmp_path / "part.json", IDS[:10])]
+    key = run_extract(first).encoder_key
+    more = tmp_path / "more.json"
+    more.write_text(json.dumps([{"annotation": f"another object {i}", "objects": IDS[i:i + 2]} for i in range(8, 15)]))
+    with pytest.raises(BadInputError, match="--precision bf16: group .* was made with --precision fp32"):
+        extract_config_for_group(first.store, key, annotations=[more], precision="bf16", device="cpu")
+    with pytest.raises(BadInputError, match="--views 0-3: group .* was made with --views 6-13"):
+        extract_config_for_group(first.store, key, annotations=[more], views="0-3", device="cpu")
+
+    texts_only, encoder = extract_config_for_group(first.store, key, annotations=[more], device="cpu",
+                                                   progress=False, unit_rows=SMALL_UNITS)
+    assert texts_only.views == tuple(range(6, 14)) and texts_only.dtype == "float32"
+    assert objects_left_out(texts_only, key) == IDS[10:16]
+    summary = run_extract(texts_only, encoder=encoder)
+    assert summary.encoder_key == key and (summary.objects_encoded, summary.texts_encoded) == (0, 7)
+
+    cfg, encoder = extract_config_for_group(first.store, key, screenshots=tmp_path / "shots", annotations=[more],
+                                            device="cpu", workers=0, progress=False, unit_rows=SMALL_UNITS)
+    assert objects_left_out(cfg, key) == []
+    summary = run_extract(cfg, encoder=encoder)
+    assert summary.encoder_key == key and summary.objects_encoded == 6
+    assert FeatureStore(first.store).keys() == [key]
+    assert sorted(FeatureStore(first.store).group().object_ids()) == sorted(IDS[:16])
