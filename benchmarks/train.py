@@ -24,11 +24,11 @@ import torch
 
 from magic_model.config import TrainConfig
 from magic_model.data import SnareDataset
-from magic_model.device import autocast, grad_scaler, resolve_device
+from magic_model.device import grad_scaler, resolve_device
 from magic_model.evaluate import accuracy
 from magic_model.models import build_model, n_parameters
-from magic_model.models.layers import smoothed_cross_entropy
-from magic_model.train import EpochStats, make_optimizer, train_epoch
+from magic_model.registry import MODELS
+from magic_model.train import EpochStats, make_optimizer, train_epoch, train_step
 from snare_features.sources import Annotation
 
 SNARE_VAL = Path(__file__).resolve().parents[1] / "tests" / "data" / "snare" / "folds_adversarial" / "val.json"
@@ -100,7 +100,8 @@ def split(
 
 def measure(args: argparse.Namespace, train_set: SnareDataset, val_set: SnareDataset, precision: str,
             device: torch.device) -> dict[str, float]:
-    """Full loop and model step alone (the same batches, pre-gathered), best of `--repeats` rounds."""
+    """Full loop and the trainer's own step alone (`train.train_step` on the same batches, pre-gathered), best of
+    `--repeats` rounds."""
     torch.manual_seed(0)
     model = build_model(args.model, image_dim=512, text_width=512, embed_dim=512).to(device)
     opt, sched = make_optimizer(TrainConfig(train="-", val="-", out="-", model=args.model).resolved(), model)
@@ -127,18 +128,7 @@ def measure(args: argparse.Namespace, train_set: SnareDataset, val_set: SnareDat
         sync()
         t0 = time.perf_counter()
         for batch in batches:
-            with autocast(device, precision):
-                loss = smoothed_cross_entropy(model(batch.images, batch.tokens, batch.token_pad, batch.pooled)
-                                              .float(), batch.labels, 0.1)
-            opt.zero_grad(set_to_none=True)
-            if scaler is None:
-                loss.backward()
-                opt.step()
-            else:
-                scaler.scale(loss).backward()
-                scaler.step(opt)
-                scaler.update()
-            sched.step()
+            train_step(model, opt, sched, batch, label_smoothing=0.1, precision=precision, scaler=scaler)
         sync()
         step_seconds.append(time.perf_counter() - t0)
     best = min(loops, key=lambda stats: stats.seconds)
@@ -156,7 +146,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, default=40, help="training batches timed per measurement")
     parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--model", default="magic", choices=["magic", "match"])
+    parser.add_argument("--model", default=next(iter(MODELS)), choices=[m for m, e in MODELS.items() if e.trains])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--repeats", type=int, default=2, help="timing rounds (the best is reported)")
     parser.add_argument("--epochs", type=int, default=75, help="epochs of the projected run")

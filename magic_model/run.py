@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import nn
 
 from magic_model.config import TrainConfig
@@ -17,6 +18,9 @@ from magic_model.device import resolve_device
 from magic_model.registry import ModelEntry, model_entry
 from magic_model.rundir import BEST, CONFIG, check_trained_encoder, load_checkpoint, load_weights, read_config
 from snare_features.errors import BadInputError
+
+# What `last.pt` holds beside the weights for training to go on from it (train.fit writes them all, every epoch).
+RESUME_STATE = ("epoch", "optimizer", "scheduler", "rng", "best")
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,8 @@ class Run:
         path = self.path / name
         state = load_checkpoint(path)
         check_trained_encoder(state, self.info, path)
+        if resuming:
+            _check_resume_state(state, path)
         found = state.get("format", 0)
         change = self.entry.predated_change(found)
         if change is not None and resuming:
@@ -70,3 +76,16 @@ class Run:
         model = self.build_model()
         load_weights(model, self.checkpoint(name), self.path / name)
         return model.to(resolve_device(device)).eval()
+
+
+def _check_resume_state(state: dict[str, Any], path: Path) -> None:
+    """A checkpoint to train on from: every part of the training state there, the epoch a count and the random
+    state a tensor (a best.pt copied over last.pt, or an edited file, would otherwise fail deep in torch)."""
+    missing = [k for k in RESUME_STATE if k not in state]
+    if missing:
+        raise BadInputError(f"{path}: holds no {', '.join(missing)}, so training cannot go on from it (a best.pt "
+                            "holds weights only); evaluate the run as it is, or train a new run with --out")
+    epoch = state["epoch"]
+    if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0 or not isinstance(state["rng"],
+                                                                                             torch.Tensor):
+        raise BadInputError(f"{path}: its epoch ({str(epoch)[:40]}) or random state is not what training wrote")

@@ -20,7 +20,7 @@ from torch import nn
 from tqdm import tqdm
 
 from magic_model.config import TrainConfig
-from magic_model.data import SnareDataset, open_split
+from magic_model.data import Batch, SnareDataset, open_split
 from magic_model.device import autocast, grad_scaler, resolve_device, resolve_precision, to_cpu
 from magic_model.evaluate import accuracy
 from magic_model.models import n_parameters
@@ -86,6 +86,27 @@ def make_optimizer(
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, WarmupConstant(cfg.warmup_steps))
 
 
+def train_step(model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+               batch: Batch, *, label_smoothing: float, precision: str = "fp32",
+               scaler: torch.amp.GradScaler | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """One optimisation step on `batch`, on its device in `precision`: forward and smoothed cross-entropy under
+    autocast, backward (through `scaler` for fp16), optimizer and scheduler steps. Returns the loss and the logits,
+    detached and not read back (a read waits for the device)."""
+    with autocast(batch.images.device, precision):
+        logits = model(batch.images, batch.tokens, batch.token_pad, batch.pooled)
+        loss = smoothed_cross_entropy(logits.float(), batch.labels, label_smoothing)
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is None:
+        loss.backward()
+        optimizer.step()
+    else:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    scheduler.step()
+    return loss.detach(), logits.detach()
+
+
 def train_epoch(
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -136,19 +157,9 @@ def train_epoch(
         t0 = time.perf_counter()
         batch = next(batches)
         data_seconds += time.perf_counter() - t0
-        with autocast(device, precision):
-            logits = model(batch.images, batch.tokens, batch.token_pad, batch.pooled)
-            loss = smoothed_cross_entropy(logits.float(), batch.labels, label_smoothing)
-        optimizer.zero_grad(set_to_none=True)
-        if scaler is None:
-            loss.backward()
-            optimizer.step()
-        else:
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-        scheduler.step()
-        pending.append((loss.detach(), len(batch)))
+        loss, logits = train_step(model, optimizer, scheduler, batch, label_smoothing=label_smoothing,
+                                  precision=precision, scaler=scaler)
+        pending.append((loss, len(batch)))
         correct += (logits.argmax(dim=1) == batch.labels).sum()
         seen += len(batch)
         if len(pending) == CHECK_EVERY or step == n_batches - 1:

@@ -161,6 +161,26 @@ def test_a_config_edited_to_name_another_group_is_refused_by_eval_predict_and_re
     assert not (tmp_path / "preds.json").exists()
 
 
+def test_a_best_checkpoint_in_place_of_last_is_refused_on_resume(trained, tmp_path: Path) -> None:
+    """best.pt holds weights only: resuming from it failed with a KeyError traceback deep in the loop."""
+    run = copy_run(trained, tmp_path / "run")
+    shutil.copy(run / "best.pt", run / "last.pt")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    one_line_error(snare_feat("train", "--resume", run, "--epochs", "2", "--no-progress"),
+                   f"{run / 'last.pt'}: holds no optimizer, scheduler, rng, best")
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+
+
+def test_a_checkpoint_whose_format_is_not_a_number_is_refused(trained, tmp_path: Path) -> None:
+    """The format is compared with the model's layer change: a string there was a TypeError traceback."""
+    import torch
+
+    run = copy_run(trained, tmp_path / "run")
+    state = torch.load(run / "best.pt", weights_only=True)
+    torch.save({**state, "format": "2"}, run / "best.pt")
+    one_line_error(snare_feat("eval", run), f"{run / 'best.pt'}: checkpoint format '2' is not a whole number")
+
+
 def test_eval_names_the_split_as_given(trained) -> None:
     result = snare_feat("eval", trained)
     assert result.returncode == 0 and result.stdout.startswith("val  "), result.stdout
