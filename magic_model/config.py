@@ -1,5 +1,6 @@
-"""The training configuration: every option of `snare-feat train`. Each model's recipe and hyper-parameters
-come from the registry (`magic_model.registry`); a run records them all, resolved, in its config.json."""
+"""The training configuration: every option of `snare-feat train`, and how the command line's options map onto it
+(`model_options`, `resume_changes`). Each model's recipe and hyper-parameters come from the registry
+(`magic_model.registry`); a run records them all, resolved, in its config.json."""
 
 from __future__ import annotations
 

@@ -194,8 +194,8 @@ def resume(run_dir: str | Path, *, progress: bool = True, stop_after: int | None
     (config.json is updated and the summary's `changed` says so); any other difference is refused."""
     run = Path(run_dir)
     with lock_run(run):
-        recorded = Run.open(run)
-        cfg, changed = recorded.config.with_changes(changes or {}, str(run / CONFIG))  # fit records them, once it
+        recorded = Run.open(run)  # config.json, read once
+        cfg, changed = recorded.config.with_changes(changes or {}, str(run / CONFIG))  # fit records them once it
         summary = fit(run, cfg, recorded=recorded, progress=progress, stop_after=stop_after)  # accepts the run
     return {**summary, "changed": changed} if changed else summary
 

@@ -355,3 +355,19 @@ def test_cli_train_eval_predict_compare(tiny_store, tmp_path: Path) -> None:
     assert json.loads(resumed)["best"] == summary["runs"][1]["best"]
     failed = runner.invoke(get_app(), ["eval", str(tmp_path / "nothing-here")])
     assert failed.exit_code != 0 and "not a run directory" in str(failed.exception)
+
+
+def test_train_options_given_again_with_resume_become_config_changes(tmp_path: Path, monkeypatch) -> None:
+    """The option-to-config rules live beside TrainConfig, callable without the CLI: flags become model options,
+    paths absolute, Enums plain values, and options that are not part of a run's config are left out."""
+    from cli.choices import DataOrder, ModelName
+    from magic_model.config import model_options, resume_changes
+
+    monkeypatch.chdir(tmp_path)
+    assert model_options(no_view_context=True, view_mask=0.0) == {"view_context": False, "view_mask": 0.0}
+    assert model_options() == {}
+    given = {"store": "s.zarr", "model": ModelName.match, "no_object_context": True, "data_order": DataOrder.shuffle,
+             "precision": None, "epochs": 9, "out": "elsewhere", "progress": False, "json_out": True}
+    assert resume_changes(given) == {"store": str(tmp_path.resolve() / "s.zarr"), "model": "match",
+                                     "object_context": False, "data_order": "shuffle", "precision": None, "epochs": 9}
+    assert resume_changes({"store": "s3://bucket/f.zarr"}) == {"store": "s3://bucket/f.zarr"}
