@@ -16,7 +16,12 @@ from cli.choices import MODEL_HELP, DataOrder, ModelName, PredictionFormat, Spli
 from cli.options import DeviceOpt, GpusOpt, JsonOpt, PrecisionOpt, RunDir, StoreOpt
 from magic_model.config import DEFAULT_STORE, EVAL_VIEW_DRAWS, absolute
 from magic_model.hparams import MagicConfig
-from magic_model.registry import model_entry
+from magic_model.registry import MODELS, model_entry
+
+
+def _recipes(field: str) -> str:
+    """'75 (MAGiC), 50 (MATCH)': a recipe field of each trained model, for --help."""
+    return ", ".join(f"{e.recipe[field]} ({e.title})" for e in MODELS.values() if e.trains)
 
 
 def _accuracy_line(name: str, acc: dict[str, Any]) -> str:
@@ -89,11 +94,11 @@ def train_cmd(
         int, typer.Option(min=2, help="M candidate objects per entry (distractors from the split).")
     ] = 2,
     epochs: Annotated[int | None, typer.Option(
-        min=1, help="Default: 75 (MAGiC), 50 (MATCH). With --resume: train on to this many epochs.")] = None,
+        min=1, help=f"Default: {_recipes('epochs')}. With --resume: train on to this many epochs.")] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Training batch size.")] = 64,
     lr: Annotated[float, typer.Option(help="Learning rate.")] = 1e-3,
     warmup_steps: Annotated[
-        int | None, typer.Option(help="Linear warm-up steps; default 10000 (MAGiC), 0 (MATCH).")
+        int | None, typer.Option(help=f"Linear warm-up steps; default {_recipes('warmup_steps')}.")
     ] = None,
     data_order: Annotated[DataOrder, typer.Option(
         help="Training order: the file's, as the authors' code (shuffle: False), or shuffled every epoch.")
