@@ -161,6 +161,26 @@ def test_a_config_edited_to_name_another_group_is_refused_by_eval_predict_and_re
     assert not (tmp_path / "preds.json").exists()
 
 
+def test_a_best_checkpoint_in_place_of_last_is_refused_on_resume(trained, tmp_path: Path) -> None:
+    """best.pt holds weights only: resuming from it failed with a KeyError traceback deep in the loop."""
+    run = copy_run(trained, tmp_path / "run")
+    shutil.copy(run / "best.pt", run / "last.pt")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    one_line_error(snare_feat("train", "--resume", run, "--epochs", "2", "--no-progress"),
+                   f"{run / 'last.pt'}: holds no optimizer, scheduler, rng, best")
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+
+
+def test_a_checkpoint_whose_format_is_not_a_number_is_refused(trained, tmp_path: Path) -> None:
+    """The format is compared with the model's layer change: a string there was a TypeError traceback."""
+    import torch
+
+    run = copy_run(trained, tmp_path / "run")
+    state = torch.load(run / "best.pt", weights_only=True)
+    torch.save({**state, "format": "2"}, run / "best.pt")
+    one_line_error(snare_feat("eval", run), f"{run / 'best.pt'}: checkpoint format '2' is not a whole number")
+
+
 def test_eval_names_the_split_as_given(trained) -> None:
     result = snare_feat("eval", trained)
     assert result.returncode == 0 and result.stdout.startswith("val  "), result.stdout
@@ -335,3 +355,19 @@ def test_cli_train_eval_predict_compare(tiny_store, tmp_path: Path) -> None:
     assert json.loads(resumed)["best"] == summary["runs"][1]["best"]
     failed = runner.invoke(get_app(), ["eval", str(tmp_path / "nothing-here")])
     assert failed.exit_code != 0 and "not a run directory" in str(failed.exception)
+
+
+def test_train_options_given_again_with_resume_become_config_changes(tmp_path: Path, monkeypatch) -> None:
+    """The option-to-config rules live beside TrainConfig, callable without the CLI: flags become model options,
+    paths absolute, Enums plain values, and options that are not part of a run's config are left out."""
+    from cli.choices import DataOrder, ModelName
+    from magic_model.config import model_options, resume_changes
+
+    monkeypatch.chdir(tmp_path)
+    assert model_options(no_view_context=True, view_mask=0.0) == {"view_context": False, "view_mask": 0.0}
+    assert model_options() == {}
+    given = {"store": "s.zarr", "model": ModelName.match, "no_object_context": True, "data_order": DataOrder.shuffle,
+             "precision": None, "epochs": 9, "out": "elsewhere", "progress": False, "json_out": True}
+    assert resume_changes(given) == {"store": str(tmp_path.resolve() / "s.zarr"), "model": "match",
+                                     "object_context": False, "data_order": "shuffle", "precision": None, "epochs": 9}
+    assert resume_changes({"store": "s3://bucket/f.zarr"}) == {"store": "s3://bucket/f.zarr"}
