@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from cli.app import app
-from cli.train_cmds import DeviceOpt, JsonOpt, PrecisionOpt, RunDir
+from cli.train_cmds import DeviceOpt, JsonOpt, RunDir, RunPrecisionOpt
 
 ObjectOpt = Annotated[list[str] | None, typer.Option("--object", help=(
     "The photos of one object: a folder (every PNG/JPEG in it, sorted), a quoted glob ('shots/a/*.jpg') or one "
@@ -38,7 +38,7 @@ def ask_cmd(
         "framed."))] = None,
     max_pixels: Annotated[int, typer.Option(help="Largest photo (width x height) decoded.")] = 50_000_000,
     device: DeviceOpt = "auto",
-    precision: PrecisionOpt = None,
+    precision: RunPrecisionOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Which object does the sentence mean? Scores each object's photos with a trained run (MAGiC, its ablations,

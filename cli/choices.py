@@ -7,10 +7,10 @@ from enum import Enum
 from pathlib import Path
 
 from magic_model.registry import MODELS
-from snare_features.devices import DEVICE_FORMS, PRECISIONS
+from snare_features.devices import DEVICE_FORMS, PRECISION_CHOICES
 
-# The precisions snare_features.devices accepts (encoder, trainer and CLI alike).
-Precision = Enum("Precision", {p: p for p in PRECISIONS}, type=str)
+# The precisions snare_features.devices accepts (encoder, trainer and CLI alike), auto first.
+Precision = Enum("Precision", {p: p for p in PRECISION_CHOICES}, type=str)
 
 
 class Dtype(str, Enum):

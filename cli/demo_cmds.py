@@ -48,4 +48,4 @@ def demo(
     on_interrupt(f"finished stages are kept in {out}; run `snare-feat demo --out {out}` again to resume")
     run_demo(DemoConfig(out=out, objects=objects, model=model, pretrained=pretrained, epochs=epochs,
                         warmup_steps=warmup_steps, seed=seed, device=device,
-                        precision=precision.value if precision else None))
+                        precision=precision.value if precision else "auto"))

@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 STORE_HELP = "Feature store: a local path or an fsspec URL."
 StoreOpt = Annotated[str, typer.Option("--store", help=STORE_HELP)]
 # extract's defaults; None in the signature tells an option given from one left out (--encoder takes the record's)
-EXTRACT_DEFAULTS = {"views": "6-13", "model": "ViT-B-32", "pretrained": "openai", "precision": "fp32",
+EXTRACT_DEFAULTS = {"views": "6-13", "model": "ViT-B-32", "pretrained": "openai", "precision": "auto",
                     "dtype": "float16"}
 
 
@@ -54,7 +54,9 @@ def extract(
     store: StoreOpt = DEFAULT_STORE,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N", callback=check_device)] = "auto",
     precision: Annotated[Precision | None, typer.Option(
-        help="Autocast precision; bf16 is ~3x faster on CPU. [default: fp32]")] = None,
+        help="Autocast precision, recorded in the group (part of its key). auto: bf16 on CUDA and on CPUs with native "
+             "bf16 (AVX512-BF16 or AMX), fp32 on other CPUs, where bf16 is emulated and slower (an AMD EPYC without "
+             "AVX-512 extracted 62 images/s in bf16 against 138 in fp32). [default: auto]")] = None,
     dtype: Annotated[Dtype | None, typer.Option(help="Stored dtype. [default: float16]")] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Images per forward pass.")] = 64,
     workers: Annotated[int | None, typer.Option(

@@ -67,7 +67,7 @@ def study_cmd(
         raise BadInputError(f"--views {views!r}: expected view counts like 1,2,4") from None
     base = TrainConfig(train=absolute(train), val=absolute(val), out=absolute(out), store=absolute(store),
                        encoder=encoder, epochs=epochs, warmup_steps=warmup_steps, batch_size=batch_size,
-                       data_order=data_order.value, device=device, precision=precision.value if precision else None)
+                       data_order=data_order.value, device=device, precision=precision.value if precision else "auto")
     from snare_features.cluster import runs_mapper
     from snare_features.runtime import parse_gpus
 

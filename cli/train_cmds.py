@@ -32,9 +32,13 @@ RunDir = Annotated[Path, typer.Argument(help="A run directory written by `snare-
 DeviceOpt = Annotated[str, typer.Option(help="auto (a GPU when there is one) | cpu | cuda | cuda:N.",
                                         callback=check_device)]
 PrecisionOpt = Annotated[Precision | None, typer.Option(help=(
-    "Autocast precision (weights, optimizer, loss and metrics stay fp32; fp16 adds loss scaling). Default: bf16 on "
-    "CUDA, fp32 on CPU (bf16 autocast is about 1.4x faster on CPUs with bf16 instructions, measured on this "
-    "project's 2-core AVX512-BF16 machine, but a CPU run's numbers then depend on the thread count)."))]
+    "Autocast precision of training (weights, optimizer, loss and metrics stay fp32; fp16 adds loss scaling). "
+    "auto: bf16 on CUDA (fp16 on GPUs without bf16) and on CPUs with native bf16 (AVX512-BF16 or AMX), fp32 on "
+    "other CPUs, where bf16 is emulated and slower (an AMD EPYC without AVX-512 trained at 13-16 samples/s in bf16 "
+    "against 188 in fp32); a CPU run's bf16 numbers depend on the thread count. The run records the concrete "
+    "precision. [default: auto]"))]
+RunPrecisionOpt = Annotated[Precision | None, typer.Option(help=(
+    "Autocast precision (auto: the device's native one, as in train). [default: the run's]"))]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result, as one JSON line (for scripts).")]
 
 
@@ -236,7 +240,7 @@ def train_cmd(
         data_order=data_order.value,
         seed=seed or 0,
         device=device,
-        precision=precision.value if precision else None,
+        precision=precision.value if precision else "auto",
     ).resolved()
     result = sweep(cfg, parse_seeds(seeds), mapper) if seeds is not None else train_run(cfg, progress=progress)
     _report_training(result, json_out)
@@ -250,7 +254,7 @@ def eval_cmd(
         Path | None, typer.Option(help="Evaluate on this annotation file instead.")
     ] = None,
     device: DeviceOpt = "auto",
-    precision: PrecisionOpt = None,
+    precision: RunPrecisionOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Accuracy (visual, blind, all) of a run's best-validation checkpoint.
@@ -279,7 +283,7 @@ def predict_cmd(
         "--format", help="leaderboard: the file the SNARE leaderboard scores, {\"0\": [...], ..., \"7\": [...]} "
         "as SNARE's code writes it; flat: one list.")] = PredictionFormat.leaderboard,
     device: DeviceOpt = "auto",
-    precision: PrecisionOpt = None,
+    precision: RunPrecisionOpt = None,
 ) -> None:
     """Predict every entry of a SNARE file; by default write the file the SNARE leaderboard scores.
 

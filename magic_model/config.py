@@ -11,7 +11,7 @@ from typing import Any
 
 from magic_model.hparams import option_names
 from magic_model.registry import model_entry
-from snare_features.devices import check_device, check_precision
+from snare_features.devices import AUTO, check_device, check_precision
 from snare_features.errors import BadInputError
 from snare_features.store import DEFAULT_STORE
 
@@ -51,7 +51,9 @@ class TrainConfig:
     label_smoothing: float = 0.1
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N; where a session ran is recorded in config.json's sessions
-    precision: str | None = None  # fp32 | bf16 | fp16 autocast; None: bf16 on CUDA, fp32 on CPU
+    # auto | fp32 | bf16 | fp16 autocast. auto (devices.auto_precision) is made concrete when the run starts and
+    # config.json records that; None (runs recorded before auto): bf16 on CUDA, fp32 on CPU, every session
+    precision: str | None = AUTO
     eval_seed: int = 0  # fixes views / second objects / distractors at evaluation, the same for every seed
 
     def resolved(self) -> TrainConfig:
@@ -110,7 +112,9 @@ class TrainConfig:
         """`{name: (this config's value, the given one)}` for each given option (a field, or a model option by its
         own name) whose value differs."""
         current = {**dataclasses.asdict(self), **self.options}  # model options are given like the others
-        return {k: (current.get(k), v) for k, v in options.items() if current.get(k) != v}
+        # precision auto asks for no setting but the device's native one: whatever a run made of it is that
+        return {k: (current.get(k), v) for k, v in options.items()
+                if current.get(k) != v and not (k == "precision" and v == AUTO)}
 
     def with_changes(self, options: dict[str, Any], where: str) -> tuple[TrainConfig, dict[str, Any]]:
         """The config of a resumed run given `options` again: equal values are fine, `epochs` may change

@@ -37,7 +37,7 @@ class DemoConfig:
     lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
     workers: int = 1
     device: str = "auto"  # training and evaluation
-    precision: str | None = None  # training autocast (None: bf16 on CUDA, fp32 on CPU)
+    precision: str | None = "auto"  # training autocast (auto: the device's native precision, recorded concrete)
     progress: bool = True
     say: Any = field(default=print, repr=False)
 
@@ -69,7 +69,9 @@ def clear_stale_run(run: Path, cfg: TrainConfig, say: Any) -> None:
     is removed under its run lock. A run the demo did not make (no demo marker) is never removed: refused."""
     from magic_model.rundir import CONFIG, lock_run, read_config
 
-    if (run / CONFIG).exists() and read_config(run)["config"] != cfg.resolved().to_dict():
+    # compared as a resumed run compares options: precision auto takes what the run made of it
+    if (run / CONFIG).exists() and TrainConfig.from_dict(read_config(run)["config"], str(run / CONFIG)).differences(
+            cfg.resolved().to_dict()):
         if made_by(run) != DEMO:
             raise BadInputError(f"{run}: holds a run with other settings that the demo did not make; it is left as "
                                 "it is: move it away, or give the demo another --out")

@@ -1,8 +1,8 @@
-"""Where and in what precision a run computes: `--device auto|cpu|cuda[:N]` and `--precision fp32|bf16|fp16`
+"""Where and in what precision a run computes: `--device auto|cpu|cuda[:N]` and `--precision auto|fp32|bf16|fp16`
 (parsed by `snare_features.devices`, as for the encoder and the CLI), as torch's own autocast (master weights,
-optimizer state, loss and metrics stay fp32; fp16 adds a gradient scaler). Defaults: bf16 on CUDA; fp32 on CPU
-(bf16 autocast is faster on CPUs with bf16 instructions, but a CPU run's numbers then depend on the thread
-count, so it is asked for, not assumed)."""
+optimizer state, loss and metrics stay fp32; fp16 adds a gradient scaler). auto (the default) is what the device
+computes natively (`snare_features.devices.auto_precision`): bf16 on CUDA and on CPUs with native bf16, fp32 on
+other CPUs, where bf16 is emulated and several times slower. A new run records the concrete precision."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from collections.abc import Iterator
 
 import torch
 
-from snare_features.devices import PRECISIONS, check_precision, resolve_device
+from snare_features import devices
+from snare_features.devices import PRECISIONS, resolve_device
 
 __all__ = ["autocast", "grad_scaler", "resolve_device", "resolve_precision", "to_cpu"]  # resolve_device: devices'
 
@@ -19,12 +20,13 @@ DTYPES = dict(zip(PRECISIONS, (None, torch.bfloat16, torch.float16), strict=True
 
 
 def resolve_precision(precision: str | None, device: torch.device) -> str:
-    """None: bf16 on CUDA (fp16 where the GPU has no bf16), fp32 on CPU."""
+    """The concrete precision on `device`: auto as `devices.resolve_precision`; None (what runs recorded before
+    auto) as it then was: bf16 on CUDA (fp16 where the GPU has no bf16), fp32 on CPU."""
     if precision is None:
         if device.type != "cuda":
             return "fp32"
         return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-    return check_precision(precision)
+    return devices.resolve_precision(precision, device)
 
 
 @contextlib.contextmanager

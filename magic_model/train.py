@@ -45,6 +45,7 @@ from magic_model.rundir import (
     truncate_metrics,
     write_config,
 )
+from snare_features.devices import AUTO
 from snare_features.errors import BadInputError, TrainingError
 from snare_features.fileio import claim_folder, remove_stale_temps
 from snare_features.interrupts import check as check_interrupt
@@ -208,6 +209,8 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
     dims = {"image_dim": val_set.image_dim, "text_width": val_set.text_width, "embed_dim": val_set.embed_dim}
     device = resolve_device(cfg.device)
     precision = resolve_precision(cfg.precision, device)
+    if cfg.precision == AUTO:  # a new run records what auto is on this device (a resumed one has it recorded)
+        cfg = replace(cfg, precision=precision)
     for dataset in (val_set, train_set):
         if dataset is not None:
             dataset.to(device)

@@ -7,7 +7,7 @@ import hashlib
 import json
 import threading
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,7 @@ class EncoderSpec:
     model: str = "ViT-B-32"  # open_clip model name, or a path to an open_clip model-config JSON
     pretrained: str = "openai"  # open_clip tag | checkpoint path | local-dir:PATH | none
     device: str = "auto"  # auto | cpu | cuda[:N]
-    precision: str = "fp32"  # fp32 | bf16 | fp16 (autocast)
+    precision: str = "fp32"  # auto | fp32 | bf16 | fp16 (autocast); auto: devices.auto_precision of the device
 
     def resolved_device(self) -> torch.device:
         """The device, parsed as the trainer and the CLI parse it (`snare_features.devices`)."""
@@ -122,9 +122,10 @@ class Encoder:
     def __init__(self, spec: EncoderSpec) -> None:
         import open_clip
 
-        self.spec = spec
         devices.check_precision(spec.precision)
         self.device = spec.resolved_device()  # refused before the model is built
+        # auto is made concrete for this device: the identity, the key and the group's record hold what ran
+        self.spec = replace(spec, precision=devices.resolve_precision(spec.precision, self.device))
         name, user_config = _model_name(spec)
         with build_errors(spec.model if user_config is not None else None):
             model, _, preprocess = _create(spec, name)

@@ -167,11 +167,12 @@ def run_extract(cfg: ExtractConfig, encoder: Encoder | None = None, mapper: Mapp
     if group is None:
         summary.seconds = time.perf_counter() - started
         return summary
-    ref, source = GroupRef(cfg.store, group.key, cfg.encoder, cfg.views, cfg.dtype), cfg.source
+    # encoder.spec: its precision resolved here (auto made concrete), so every worker computes the planned group
+    ref, source = GroupRef(cfg.store, group.key, encoder.spec, cfg.views, cfg.dtype), cfg.source
     if distributed:  # paths every worker reaches; workers build their own encoder
         from snare_features.cluster import shared_path, shared_url
 
-        ref = replace(ref, store=shared_url(cfg.store), spec=portable_spec(cfg.encoder))
+        ref = replace(ref, store=shared_url(cfg.store), spec=portable_spec(encoder.spec))
         source = replace(source, root=Path(shared_path(source.root))) if source else None
     context_length, workers = encoder.context_length, _decode_workers(cfg, encoder)
     with group.store.lock(group.key):

@@ -123,3 +123,72 @@ def test_one_device_parser_refuses_the_same_values_everywhere_at_parse_time(tiny
         EncoderSpec(device=device).resolved_device()
     with pytest.raises(BadInputError, match=f"--device '{device}': choose {forms}$"):
         resolve_device(device)
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_computes_bf16_natively() -> None:
+    """bf16 autocast on a CPU without native bf16 (an AMD EPYC, AVX2 only) trained at 13-16 samples/s against 188
+    in fp32: auto takes bf16 on a CPU only with AVX512-BF16 or AMX-BF16, read from torch's own CPU query, which
+    agrees with the kernel's /proc/cpuinfo flags."""
+    from snare_features import devices
+
+    assert not devices.native_bf16({"avx2", "avx512_f", "avx512_bw", "fma"})
+    assert devices.native_bf16({"avx2", "avx512_bf16"}) and devices.native_bf16({"amx_tile", "amx_bf16"})
+    cpu = torch.device("cpu")
+    native = devices.native_bf16(devices.cpu_flags())
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        flags = {f for line in cpuinfo.read_text().splitlines() if line.startswith("flags") for f in line.split()}
+        assert native == devices.native_bf16(flags)
+    assert resolve_precision("auto", cpu) == devices.auto_precision(cpu) == ("bf16" if native else "fp32")
+    for explicit in ("fp32", "bf16", "fp16"):  # as given, on every CPU
+        assert resolve_precision(explicit, cpu) == explicit
+    with pytest.raises(BadInputError, match="--precision 'fp8': choose auto, fp32, bf16, fp16$"):
+        devices.check_precision("fp8")
+
+
+def test_extract_with_auto_precision_records_the_concrete_one_and_keys_the_same_group(tiny_store,
+                                                                                    tmp_path: Path) -> None:
+    """auto is resolved before the group is keyed and recorded: the group holds fp32 or bf16 (what this CPU runs),
+    and extracting again without --precision, or with that precision named, finds the same group."""
+    from conftest import TINY_CONFIG
+
+    from snare_features import devices
+    from snare_features.store import FeatureStore
+
+    concrete = devices.auto_precision(torch.device("cpu"))
+    few = tmp_path / "few.json"
+    few.write_text(json.dumps(json.loads(tiny_store.val.read_text())[:3]))
+    store = tmp_path / "s.zarr"
+    args = ["extract", "--screenshots", tiny_store.screenshots, "--annotations", few, "--store", store,
+            "--model", TINY_CONFIG, "--pretrained", "none", "--device", "cpu", "--json"]
+    first = snare_feat(*args, "--precision", "auto")
+    assert first.returncode == 0, first.stderr
+    key = json.loads(first.stdout.splitlines()[-1])["encoder_key"]
+    assert FeatureStore(store).group(key).attrs["precision"] == concrete
+    for again in ([], ["--precision", concrete]):
+        result = snare_feat(*args, *again)
+        assert result.returncode == 0, result.stderr
+        info = json.loads(result.stdout.splitlines()[-1])
+        assert info["encoder_key"] == key and info["objects_encoded"] == 0 and info["objects_skipped"] > 0
+    assert list(FeatureStore(store).keys()) == [key]
+
+
+def test_a_run_with_auto_precision_records_the_concrete_one_and_resumes_with_auto_given(tiny_store,
+                                                                                      tmp_path: Path) -> None:
+    """A new run records what auto is on its device, so a resume (on any device) keeps training in it; auto
+    given again with --resume, or by a sweep over the run, is no change; an explicit other precision still is."""
+    from magic_model.sweep import check_same_options
+
+    run = tmp_path / "run"
+    train(config(tiny_store, run, device="cpu"), progress=False, stop_after=1)  # precision: the default, auto
+    concrete = resolve_precision("auto", torch.device("cpu"))
+    info = json.loads((run / "config.json").read_text())
+    assert info["config"]["precision"] == concrete and info["sessions"][0]["precision"] == concrete
+    check_same_options(run, config(tiny_store, run, device="cpu", precision="auto"))
+    result = snare_feat("train", "--resume", run, "--precision", "auto", "--no-progress", "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads((run / "config.json").read_text())
+    assert info["config"]["precision"] == concrete and [s["precision"] for s in info["sessions"]] == [concrete] * 2
+    other = "bf16" if concrete == "fp32" else "fp32"
+    with pytest.raises(BadInputError, match=f"keeps its options: precision = '{concrete}'"):
+        resume(run, progress=False, changes={"precision": other})
