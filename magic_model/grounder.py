@@ -5,8 +5,11 @@ its store group; the group records the encoder: `encoder_record.load_group_encod
 the group's identity key). `which(sentence, objects)` encodes the photos and the sentence as extraction encoded the
 store's rows (the encoder's own preprocess and precision; features rounded through the group's dtype, as the store
 round trip does), and scores them with the run's model: on the screenshots a store row came from, the
-probabilities equal `eval`'s for that entry (to float rounding). Every photo given is used: all models pool each
-object's views with a max, so objects may have any number of photos (padding is masked, `view_pad`).
+probabilities equal `eval`'s for that entry (to float rounding). All models pool each object's views with a max,
+so objects may have any number of photos (padding is masked, `view_pad`). Which photos are used (`views`): by
+default the run's own views (its group's, e.g. 6-13) where an object's photo files follow ShapeNetSem's
+`<id>-<k>.png` naming (a screenshot folder holds views 0-13, and runs are trained and scored on 6-13), otherwise
+every photo given; `views="all"` takes every photo, a tuple of view numbers those files. `Answer.photos` names them.
 
 Photos: paths, PIL images, or uint8 arrays H x W (grey), H x W x 3 (RGB, not OpenCV's BGR) or H x W x 4 (RGBA),
 decoded by load_rgb's rules (16-bit scaled to 8 bits, alpha composited on white, palette transparency, the pixel
@@ -27,6 +30,7 @@ import glob
 import hashlib
 import io
 import os
+import re
 import threading
 import time
 import warnings
@@ -63,6 +67,8 @@ PHOTO_SUFFIXES = IMAGE_SUFFIXES  # sources.list_images: one rule for photos and 
 ENCODE_BATCH = 64  # images per encoder forward pass, as extraction's default
 DECODE_THREADS = 4  # at most, fewer on fewer cores
 ImageLike = Any  # str | os.PathLike | PIL.Image.Image | np.ndarray | Photo
+VIEW_NAME = re.compile(r"(?P<object>.+)-(?P<view>[0-9]{1,5})")  # a file stem `<id>-<k>`: ShapeNetSem's screenshots
+ViewChoice = str | Sequence[int] | None  # None: the run's views where files are named by view; "all"; view numbers
 
 
 # -- photos ---------------------------------------------------------------------------------------------------
@@ -181,12 +187,49 @@ def object_photos(spec: str | Path) -> list[Path]:
     raise BadInputError(f"{text}: no such folder or file; give a folder of the object's photos or a glob")
 
 
+def photo_view(photo: Photo) -> tuple[str, int] | None:
+    """`(id, k)` of a photo file named `<id>-<k>.<ext>` (ShapeNetSem's screenshots), else None."""
+    match = VIEW_NAME.fullmatch(Path(photo.source).stem) if photo.is_path else None
+    return (match["object"], int(match["view"])) if match else None
+
+
+def select_views(photos: list[Photo], views: ViewChoice, run_views: Sequence[int], where: str) -> list[Photo]:
+    """The photos of one object to use: `views` None takes the run's views when the photos are one object's
+    screenshots (files `<id>-<k>.png`, one id) holding every view of the run, else every photo; "all" every photo;
+    view numbers exactly those files (each must be there, named so)."""
+    if isinstance(views, str):
+        if views != "all":
+            raise BadInputError(f"views {views!r}: give None (the run's), 'all' or view numbers")
+        return photos
+    by_view: dict[int, Photo] = {}
+    ids = set()
+    for p in photos:
+        named = photo_view(p)
+        k = named[1] if named else None
+        ids.add(named[0] if named else None)
+        if k is None or k in by_view or len(ids) > 1:  # not one object's screenshots: the selection cannot apply
+            if views is None:
+                return photos
+            raise BadInputError(f"{where}: {p.name} is not named <id>-<view>.png with the others' id (or repeats a "
+                                "view); --views picks screenshot files by their view number: give --views all for "
+                                "these photos")
+        by_view[k] = p
+    if views is None:
+        return [by_view[k] for k in run_views] if run_views and set(run_views) <= set(by_view) else photos
+    missing = [k for k in views if k not in by_view]
+    if missing:
+        raise BadInputError(f"{where}: no photo of view(s) {', '.join(map(str, missing))} (it has views "
+                            f"{', '.join(map(str, sorted(by_view)))})")
+    return [by_view[k] for k in views]
+
+
 # -- answers --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Answer:
     """The object meant (`choice`, an index into the objects given), `probabilities` (the softmax of the model's
-    `logits`, one per object), the photos used per object (`views`: every one given), how many distinct photos
-    were encoded and how many came from the cache, and the call's seconds per part (`decode`: open and the
+    `logits`, one per object), how many photos each object used (`views`) and which (`photos`: their names, the
+    file paths for files; see `select_views`), how many distinct photos were encoded and how many came from the
+    cache, and the call's seconds per part (`decode`: open and the
     preprocess's CPU half, `image`: the image encoder, `text`, `model`, `cache`; for `which_many`, the whole
     call's)."""
 
@@ -198,6 +241,7 @@ class Answer:
     encoded: int = 0
     cached: int = 0
     seconds: dict[str, float] = field(default_factory=dict)
+    photos: list[list[str]] = field(default_factory=list)
 
 
 @dataclass
@@ -213,12 +257,14 @@ class Grounder:
 
     def __init__(self, run: Path, info: dict[str, Any], cfg: Any, model: torch.nn.Module, encoder: Any,
                  group_attrs: dict[str, Any], device: torch.device, precision: str, cache: str | None,
-                 max_pixels: int, batch_size: int) -> None:
+                 max_pixels: int, batch_size: int, views: ViewChoice = None) -> None:
         self.run, self.info, self.cfg, self.model, self.encoder = run, info, cfg, model, encoder
         self.key = str(info["encoder"])
         self.group_attrs = group_attrs
         self.dtype = np.dtype(str(group_attrs.get("dtype") or "float16"))
         self.n_views = int(group_attrs["n_views"])
+        self.run_views = tuple(int(v) for v in group_attrs.get("views") or ())  # the views its rows came from
+        self.views = views if views is None or isinstance(views, str) else tuple(int(v) for v in views)
         self.device, self.precision, self.cache = device, precision, cache
         self.max_pixels, self.batch_size = max_pixels, batch_size
         self._lock = threading.Lock()
@@ -228,11 +274,13 @@ class Grounder:
     @classmethod
     def load(cls, run_dir: str | Path, *, device: str = "auto", precision: str | None = None,
              pretrained: str | None = None, cache: str | None = None, checkpoint: str = BEST,
-             max_pixels: int = DEFAULT_MAX_PIXELS, batch_size: int = ENCODE_BATCH) -> Grounder:
+             max_pixels: int = DEFAULT_MAX_PIXELS, batch_size: int = ENCODE_BATCH, views: ViewChoice = None
+             ) -> Grounder:
         """The run's `checkpoint` (best validation) and its encoder, on `device`, the model in `precision`
         (default: the run's, resolved for the device; the encoder keeps its group's). `pretrained`: where the
         encoder's weights are now, when they moved (checked against the group's record and identity key).
-        `cache`: a feature store for encoded photos (see the module docstring)."""
+        `cache`: a feature store for encoded photos (see the module docstring). `views`: which photos of each
+        object are used (`select_views`; default: the run's views where the files are named by view)."""
         from magic_model.evaluate import load_run_model
         from snare_features.encoder_record import load_group_encoder
 
@@ -253,7 +301,8 @@ class Grounder:
         if found != info["dims"]:
             raise BadInputError(f"{run}: its config records input sizes {info['dims']}, but encoder {group.key} "
                                 f"gives {found}; was config.json replaced?")
-        return cls(run, info, cfg, model, encoder, dict(group.attrs), dev, precision, cache, max_pixels, batch_size)
+        return cls(run, info, cfg, model, encoder, dict(group.attrs), dev, precision, cache, max_pixels, batch_size,
+                   views)
 
     def __repr__(self) -> str:
         return (f"Grounder({str(self.run)!r}, model={self.cfg.model}, encoder={self.key}, device={self.device}, "
@@ -311,7 +360,8 @@ class Grounder:
             keys = {self._photo_key(p) for photos in q.photos for p in photos}
             answers.append(Answer(q.sentence, int(row.argmax()), torch.softmax(row, dim=0).tolist(), row.tolist(),
                                   [len(photos) for photos in q.photos], encoded=len(keys - cached.keys()),
-                                  cached=len(keys & cached.keys()), seconds=dict(seconds)))
+                                  cached=len(keys & cached.keys()), seconds=dict(seconds),
+                                  photos=[[p.name for p in photos] for photos in q.photos]))
         return answers
 
     # -- steps --------------------------------------------------------------------------------------------
@@ -343,7 +393,8 @@ class Grounder:
             views = list(views)
             if not views:
                 raise BadInputError(f"{where}object {j} has no photos; give at least one photo of every object")
-            photos.append([Photo(v, f"{where}object {j} photo {k}") for k, v in enumerate(views)])
+            given = [Photo(v, f"{where}object {j} photo {k}") for k, v in enumerate(views)]
+            photos.append(select_views(given, self.views, self.run_views, f"{where}object {j}"))
         return _Question(sentence, photos)
 
     def _photo_key(self, photo: Photo) -> str:

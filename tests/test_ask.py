@@ -515,3 +515,36 @@ def test_cache_does_not_answer_a_blue_palette_photo_with_a_red_ones_feature(runs
     first = grounder.which(pairs[0]["annotation"], [[red], [green]])
     second = grounder.which(pairs[0]["annotation"], [[blue], [green]])
     assert (first.encoded, second.encoded, second.cached) == (2, 1, 1)
+
+
+def test_ask_on_a_screenshot_folder_uses_the_runs_views_and_names_them(runs, entries, tiny_store,
+                                                                        tmp_path: Path) -> None:
+    """A ShapeNetSem screenshot folder holds views 0-13; runs are trained and scored on the group's 6-13. `ask DIR/`
+    used all 14 photos (its answers then differed from `predict`'s): by default it takes the run's views where the
+    files are named <id>-<k>.png, says which photos it used, and --views picks others."""
+    path, pairs = entries
+    want, _ = eval_probabilities(runs["magic"], path)
+    folders = [tiny_store.screenshots / o for o in pairs[1]["objects"]]
+    assert len(object_photos(folders[0])) == 14
+    args = ["ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object", folders[1],
+            "--device", "cpu"]
+    result = snare_feat(*args, "--json")
+    assert result.returncode == 0, result.stderr
+    answer = json.loads(result.stdout)
+    assert answer["views"] == [8, 8]
+    assert answer["photos"] == [[str(p) for p in views_of(tiny_store, o)] for o in pairs[1]["objects"]]
+    np.testing.assert_allclose(answer["probabilities"], want[1].numpy(), rtol=0, atol=TOL)
+    human = snare_feat(*args)
+    assert human.returncode == 0 and human.stdout.count("(8 photos: views 6-13)") == 2, human.stdout
+    every = json.loads(snare_feat(*args, "--views", "all", "--json").stdout)
+    assert every["views"] == [14, 14] and len(every["photos"][0]) == 14
+    two = json.loads(snare_feat(*args, "--views", "0,13", "--json").stdout)
+    assert [[Path(p).name for p in photos] for photos in two["photos"]] == [
+        [f"{o}-0.png", f"{o}-13.png"] for o in pairs[1]["objects"]]
+    one_line_error(snare_feat(*args, "--views", "12-15"), "object 0: no photo of view(s) 14, 15")
+    grounder = Grounder.load(runs["magic"], device="cpu")  # the API: the same default, photos named in the answer
+    assert grounder.which(pairs[1]["annotation"], [object_photos(f) for f in folders]).views == [8, 8]
+    arrays = [[np.asarray(Image.open(p)) for p in object_photos(f)] for f in folders]  # not named by view: all
+    assert grounder.which(pairs[1]["annotation"], arrays).views == [14, 14]
+    with pytest.raises(BadInputError, match="not named <id>-<view>.png"):
+        Grounder.load(runs["magic"], device="cpu", views=(6, 7)).which("the red one", arrays)
