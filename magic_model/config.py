@@ -130,6 +130,19 @@ class TrainConfig:
         return cfg, {k: {"was": old, "now": new} for k, (old, new) in differ.items()}
 
 
+def warmup_warning(cfg: TrainConfig, train_entries: int) -> str | None:
+    """A line when the LR warm-up outlasts the whole run (the learning rate then never reaches --lr), else None.
+    The paper's 10,000 steps fit SNARE's 39,104 training entries (611 steps an epoch, 75 epochs); a small
+    benchmark's run can be shorter than its warm-up. The value is kept as given: the user decides."""
+    steps = cfg.epochs * -(-train_entries // cfg.batch_size)
+    if not cfg.warmup_steps or cfg.warmup_steps <= steps:
+        return None
+    return (f"--warmup-steps {cfg.warmup_steps} is longer than the whole run ({cfg.epochs} epochs x "
+            f"{-(-train_entries // cfg.batch_size)} batches = {steps} steps): the learning rate ends at "
+            f"{100 * steps / cfg.warmup_steps:.2g} % of --lr {cfg.lr:g}; give --warmup-steps {steps} or fewer to "
+            "reach it")
+
+
 def _moved_options(values: dict[str, Any], where: str) -> dict[str, Any]:
     """A config written before the registry (model options as top-level fields): those options moved into
     `options` where the model has them, dropped where it has not and they hold what the run then used.

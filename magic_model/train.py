@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from magic_model.config import TrainConfig
+from magic_model.config import TrainConfig, warmup_warning
 from magic_model.data import SnareDataset, open_split
 from magic_model.device import autocast, grad_scaler, resolve_device, resolve_precision, to_cpu
 from magic_model.evaluate import accuracy
@@ -224,6 +225,8 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
     session = {"device": str(device), "precision": precision, "torch": torch.__version__,
                **device_record(), "from_epoch": 0}  # where and how this call trains: a resumed run may move
     if not resuming:
+        if train_set is not None and (warning := warmup_warning(cfg, len(train_set))):
+            warnings.warn(warning, stacklevel=2)
         write_config(run, {
             "config": cfg.to_dict(), "n_parameters": n_parameters(model), "encoder": val_set.encoder,
             "store": cfg.store, "dims": dims, "train_entries": len(train_set) if train_set is not None else 0,
