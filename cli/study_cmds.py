@@ -29,10 +29,13 @@ def study_cmd(
     warmup_steps: Annotated[int | None, typer.Option(min=0, help="MAGiC's linear warm-up (default 10000).")] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Training batch size.")] = 64,
     data_order: Annotated[DataOrder, typer.Option(help="Training order (the authors': file).")] = DataOrder.file,
-    views: Annotated[str, typer.Option(help="The fewer-views study: MAGiC and MATCH at each of these view counts.")
-                     ] = "1,2,4",
-    variants: Annotated[str | None, typer.Option(
-        help="Only these rows, comma-separated (e.g. magic,match,no-object-context; MAGiC always runs).")] = None,
+    views: Annotated[str | None, typer.Option(help=(
+        "The fewer-views study: MAGiC and MATCH at each of these view counts K, the rows magic-Kv and match-Kv "
+        "(with --variants, name them: magic-2v). [default: 1,2,4]"))] = None,
+    variants: Annotated[str | None, typer.Option(help=(
+        "Only these rows, comma-separated; MAGiC always runs. The rows: magic, no-object-context, "
+        "no-view-context, no-context, match, zero-shot, and per --views K magic-Kv, match-Kv (e.g. "
+        "magic,match,magic-2v)."))] = None,
     cluster: Annotated[str | None, typer.Option(
         help="Spread the runs over dask: 'local:N' worker processes or a scheduler address.")] = None,
     parallel: Annotated[int | None, typer.Option(min=1, help="Train N runs side by side on this machine's device."
@@ -57,10 +60,11 @@ def study_cmd(
       snare-feat study --train train.json --val val.json --seeds 0-9 --cluster local:2 --out runs/study10
     """
     from magic_model.config import TrainConfig
-    from magic_model.study import StudyConfig, format_study, run_study
+    from magic_model.study import StudyConfig, format_study, run_study, unused_views
     from snare_features.errors import BadInputError
 
     on_interrupt(f"finished runs are kept in {out}; run the same command again to resume")
+    given_views, views = views is not None, "1,2,4" if views is None else views
     try:
         view_counts = tuple(int(v) for v in views.split(",") if v.strip())  # "" : no fewer-views rows
     except ValueError:
@@ -73,6 +77,11 @@ def study_cmd(
 
     mapper = runs_mapper(cluster, parallel, "study", device, parse_gpus(gpus))
     only = tuple(v.strip() for v in variants.split(",") if v.strip()) if variants is not None else None
+    unused = unused_views(view_counts, only) if given_views else []
+    if unused:
+        rows = ", ".join(f"{m}-{k}v" for k in unused for m in ("magic", "match"))
+        typer.echo(f"warning: --views {','.join(map(str, unused))}: none of the --variants trains with "
+                   f"{'it' if len(unused) == 1 else 'them'}; add {rows} to --variants for those rows", err=True)
     result = run_study(StudyConfig(base, tuple(parse_seeds(seeds)), absolute(test) if test else None,
                                    view_counts, only), mapper)
     typer.echo(json.dumps(result) if json_out else format_study(result))

@@ -170,7 +170,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             precision=cfg.precision,
         )
         clear_stale_run(run, train_cfg, say)
-        train_one(train_cfg)
+        train_one(train_cfg, progress=cfg.progress)  # an epoch bar and a line per epoch: minutes, not silence
         results[model] = {
             "val": evaluate(run, "val", device=cfg.device),
             "test": evaluate(run, annotations=test_labelled, device=cfg.device),

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from magic_model.config import TrainConfig
 from magic_model.sweep import Mapper, seed_mean, seed_std, train_one
 from snare_features.errors import BadInputError
@@ -62,6 +64,13 @@ def study_variants(views: Sequence[int] = (1, 2, 4), only: Sequence[str] | None 
     return [v for v in rows if v.name == REFERENCE or v.name in only]
 
 
+def unused_views(views: Sequence[int], only: Sequence[str] | None) -> list[int]:
+    """The view counts of `views` that no chosen variant trains with (`--variants` without `magic-Kv` or
+    `match-Kv` drops the fewer-views rows of K): the study would leave them out without a word."""
+    chosen = study_variants(views, only)
+    return [k for k in views if not any(v.views == k for v in chosen)]
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """What `snare-feat study` needs; `base` holds the options every run shares (data, store, epochs, data
@@ -97,7 +106,8 @@ def run_study(cfg: StudyConfig, mapper: Mapper = map) -> dict[str, Any]:
         raise BadInputError("--seeds: no seed given")
     out = claim_folder(cfg.base.out, "a study", "study", ours=lambda folder: (folder / STUDY).exists())
     runs = cfg.runs()
-    list(mapper(train_one, [c for _, c in runs]))
+    # one bar over the study's runs (each finished run one step; hidden where stderr is not a terminal)
+    list(tqdm(mapper(train_one, [c for _, c in runs]), total=len(runs), desc="study runs", unit="run", disable=None))
     splits = {"val": cfg.base.val} | ({"test": cfg.test} if cfg.test else {})
     kinds = {name: entry_kinds(path) for name, path in splits.items()}
     scores: dict[str, dict[str, list[dict[str, Any]]]] = {}

@@ -19,15 +19,16 @@ SWEEP, SUMMARY = "sweep.json", "summary.json"
 Mapper = Callable[[Callable[[TrainConfig], dict[str, Any]], Iterable[TrainConfig]], Iterable[dict[str, Any]]]
 
 
-def train_one(config: TrainConfig) -> dict[str, Any]:
+def train_one(config: TrainConfig, progress: bool = False) -> dict[str, Any]:
     """Train (or resume, if it was started with the same options) one run; top-level and picklable, for any map
-    (dask too). A run there trained with other options is refused, never reported as this one (nor deleted)."""
+    (dask too). A run there trained with other options is refused, never reported as this one (nor deleted).
+    `progress`: the epoch bar and a line per epoch (one run in the foreground, as the demo's)."""
     from magic_model.train import resume, train
 
     if (Path(config.out) / CONFIG).exists():
         check_same_options(Path(config.out), config)
-        return resume(config.out, progress=False, changes={"epochs": config.epochs})
-    return train(config, progress=False)
+        return resume(config.out, progress=progress, changes={"epochs": config.epochs})
+    return train(config, progress=progress)
 
 
 def check_same_options(run: Path, config: TrainConfig) -> None:

@@ -10,6 +10,7 @@ checkpoint.
 from __future__ import annotations
 
 import math
+import sys
 import time
 import warnings
 from dataclasses import dataclass, replace
@@ -159,7 +160,7 @@ def train_epoch(
         if len(pending) == CHECK_EVERY or step == n_batches - 1:
             read_back()
             steps_before = step + 1
-            bar.set_postfix(loss=f"{total_loss / seen:.4f}", acc=f"{int(correct) / seen:.3f}", refresh=False)
+            bar.set_postfix(loss=f"{total_loss / seen:.4f}", acc=f"{100 * int(correct) / seen:.1f}%", refresh=False)
         bar.update()
     bar.close()
     return EpochStats(total_loss / seen, int(correct) / seen, seen, time.perf_counter() - start, data_seconds)
@@ -301,6 +302,9 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
         plot_curves(history, run / CURVES)
         check_interrupt()  # matplotlib's first import can swallow a Ctrl-C
         if progress and stats is not None:
-            tqdm.write(f"epoch {epoch}/{cfg.epochs}  loss {stats.loss:.4f}  train acc {stats.accuracy:.3f}  "
-                       f"val all {val['all']:.3f}  ({stats.samples / stats.seconds:.0f} samples/s)")
+            # on stderr, beside the bars: stdout is the result's (train --json prints only the JSON line); accuracies
+            # in percent, as the summary prints them
+            tqdm.write(f"epoch {epoch}/{cfg.epochs}  loss {stats.loss:.4f}  train acc {100 * stats.accuracy:.1f} %  "
+                       f"val all {100 * val['all']:.1f} %  ({stats.samples / stats.seconds:.0f} samples/s)",
+                       file=sys.stderr)
     return summarize(run, cfg.to_dict(), history, n_parameters(model))

@@ -58,3 +58,37 @@ def test_a_warmup_longer_than_the_whole_run_is_warned_about_once(tiny_store, tmp
     fits = subprocess.run([*args, "--warmup-steps", "3", "--out", str(tmp_path / "fits")], capture_output=True,
                           text=True, env=env, timeout=300)
     assert fits.returncode == 0 and "warmup" not in fits.stderr, fits.stderr
+
+
+def test_study_warns_about_views_that_no_chosen_variant_uses(tiny_store, tmp_path) -> None:
+    """`study --variants magic,match --views 2` dropped the 2-view rows without a word (they are magic-2v and
+    match-2v): --help names them, and a --views value none of the chosen variants uses is warned about."""
+    import json
+
+    text = " ".join(snare_feat("study", "--help").stdout.split())
+    assert "magic-Kv, match-Kv" in text and "magic-2v" in text
+    args = ["study", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
+            "--seeds", "0-0", "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--json"]
+    result = snare_feat(*args, "--variants", "magic", "--views", "2,4", "--out", tmp_path / "study")
+    assert result.returncode == 0, result.stderr
+    assert [line for line in result.stderr.splitlines() if line.startswith("warning:")] == [
+        "warning: --views 2,4: none of the --variants trains with them; add magic-2v, match-2v, magic-4v, match-4v "
+        "to --variants for those rows"]
+    assert set(json.loads(result.stdout)["variants"]) == {"magic"}
+    kept = snare_feat(*args, "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
+    assert kept.returncode == 0 and "warning:" not in kept.stderr, kept.stderr
+    assert set(json.loads(kept.stdout)["variants"]) == {"magic", "magic-2v"}
+
+
+def test_train_json_keeps_stdout_for_the_result_and_epochs_in_percent(tiny_store, tmp_path) -> None:
+    """With progress on (the default), the per-epoch line went to stdout before `--json`'s line, and printed
+    fractions (val all 0.530) where the summary prints percent: it goes to stderr, in percent."""
+    import json
+
+    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                        tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--out",
+                        tmp_path / "run", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)  # the one line on stdout
+    (line,) = [line for line in result.stderr.splitlines() if line.startswith("epoch 1/1")]
+    assert f"val all {100 * summary['best']['all']:.1f} %" in line and "train acc " in line

@@ -104,3 +104,19 @@ def test_demo_into_a_folder_that_is_not_ours_is_refused(tmp_path):
     (theirs / "report.json").write_text("a user's file")
     one_line_error(snare_feat("demo", "--out", theirs), f"{theirs}: not empty and not made by snare-feat")
     assert [p.name for p in theirs.iterdir()] == ["report.json"]
+
+
+def test_the_demos_training_shows_a_line_per_epoch(tiny_store, tmp_path, capsys, one_torch_thread):
+    """The demo trained each model for minutes without a word (train_one always ran silent): it now shows the
+    epoch bar and one line per epoch (on stderr), as `train` does; sweeps and studies keep theirs quiet."""
+    from magic_model.config import TrainConfig
+    from magic_model.sweep import train_one
+
+    cfg = TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(tmp_path / "run"),
+                      store=str(tiny_store.store_path), epochs=2, batch_size=64, warmup_steps=5, device="cpu")
+    train_one(cfg, progress=True)
+    err = capsys.readouterr().err
+    assert [line.split()[:2] for line in err.splitlines() if line.startswith("epoch ") and "val all" in line] == [
+        ["epoch", "1/2"], ["epoch", "2/2"]]
+    train_one(cfg)  # the default: silent (a finished run, re-read)
+    assert "epoch" not in capsys.readouterr().err
