@@ -14,7 +14,7 @@ import typer
 from cli.app import app
 from cli.train_cmds import DeviceOpt, JsonOpt, RunDir, RunPrecisionOpt
 
-ObjectOpt = Annotated[list[str] | None, typer.Option("--object", help=(
+ObjectOpt = Annotated[list[str] | None, typer.Option("--object", metavar="PHOTOS", help=(
     "The photos of one object: a folder (every PNG/JPEG in it, sorted), a quoted glob ('shots/a/*.jpg') or one "
     "file. Give it once per object, 2 or more objects; any number of photos per object (all models pool an "
     "object's views with a max). Which of them are used: see --views."))]

@@ -38,7 +38,7 @@ def extract(
     screenshots: Annotated[Path | None, typer.Option(help="ShapeNetSem screenshots: <DIR>/<id>/<id>-<k>.png.")] = None,
     views_dir: Annotated[Path | None, typer.Option(
         help="Generic layout instead: <DIR>/<id>/*.png (or JPEG ...), in natural order (2.png before 10.png).")] = None,
-    annotations: Annotated[list[Path] | None, typer.Option(
+    annotations: Annotated[list[Path] | None, typer.Option(metavar="FILE",
         help="SNARE annotation file(s); their objects and texts are encoded. Repeat the option for several. "
              "Without any, every object folder is encoded.")] = None,
     views: Annotated[str | None, typer.Option(

@@ -94,7 +94,10 @@ def _report_training(result: dict[str, Any], json_out: bool) -> None:
         for run in result["runs"]:
             typer.echo(_accuracy_line(f"seed {run['seed']}", run["best"]))
         typer.echo(_accuracy_line("mean", result["mean"]))
-        typer.echo(_accuracy_line("std", result["std"]))
+        if len(result["runs"]) > 1:
+            typer.echo(_accuracy_line("std", result["std"]))
+        else:  # one seed has no spread: a std of 0.0 would claim one
+            typer.echo(f"{'std':<12} - (1 run)")
     else:
         typer.echo(
             f"{result['run_dir']}: {result['epochs_done']}/{result['epochs']} epochs, "
@@ -246,10 +249,20 @@ def train_cmd(
     _report_training(result, json_out)
 
 
+def _check_split(value: str) -> str:
+    """--split: a split the run records; `test` gets the way to score one (SNARE's test.json has no labels)."""
+    if value not in {s.value for s in Split}:
+        hint = (": a run records no test file, and SNARE's test.json hides its labels; score a labelled test file "
+                "with --annotations FILE (the demo writes folds/test_labelled.json)") if value == "test" else ""
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(repr(s.value) for s in Split)}{hint}")
+    return value
+
+
 @app.command("eval")
 def eval_cmd(
     run_dir: RunDir,
-    split: Annotated[Split, typer.Option(help="The annotation file recorded in the run's config.")] = Split.val,
+    split: Annotated[str, typer.Option(metavar="[train|val]", callback=_check_split, help=(
+        "The annotation file recorded in the run's config."))] = Split.val.value,
     annotations: Annotated[
         Path | None, typer.Option(help="Evaluate on this annotation file instead.")
     ] = None,
@@ -267,11 +280,11 @@ def eval_cmd(
     """
     from magic_model.evaluate import evaluate
 
-    acc = evaluate(run_dir, split.value, annotations, device=device, precision=precision.value if precision else None)
+    acc = evaluate(run_dir, split, annotations, device=device, precision=precision.value if precision else None)
     if json_out:
         typer.echo(json.dumps(acc))
     else:
-        typer.echo(_accuracy_line(str(annotations or split.value), acc) + f"  (n = {acc['n']})")
+        typer.echo(_accuracy_line(str(annotations or split), acc) + f"  (n = {acc['n']})")
 
 
 @app.command("predict")

@@ -379,7 +379,11 @@ def plot_learning_curves(curves: dict[str, Any], path: Path) -> None:
 
 
 def _pm(cell: dict[str, Any]) -> str:
-    return "            -" if cell["mean"] is None else f"{100 * cell['mean']:6.1f} +-{100 * cell['std']:4.1f}"
+    if cell["mean"] is None:
+        return "            -"
+    if len(cell.get("values") or ()) == 1:  # one run has no spread: "+- 0.0" would claim one
+        return f"{100 * cell['mean']:5.1f} (1 run)"
+    return f"{100 * cell['mean']:6.1f} +-{100 * cell['std']:4.1f}"
 
 
 def _versus(w: dict[str, Any] | None) -> str:

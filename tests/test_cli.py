@@ -78,6 +78,33 @@ def test_study_warns_about_views_that_no_chosen_variant_uses(tiny_store, tmp_pat
     kept = snare_feat(*args, "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
     assert kept.returncode == 0 and "warning:" not in kept.stderr, kept.stderr
     assert set(json.loads(kept.stdout)["variants"]) == {"magic", "magic-2v"}
+    # the table of one seed: "+- 0.0" claimed a spread that one run cannot have (the runs are re-read, not trained)
+    table = snare_feat(*args[:-1], "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
+    assert table.returncode == 0 and "(1 run)" in table.stdout and "+- 0.0" not in table.stdout, table.stdout
+
+
+def test_help_shows_metavars_not_python_types() -> None:
+    """`--annotations <list[Path]>` and `--object <list[str]>` showed Python types where a user reads what to type."""
+    extract, ask = (" ".join(snare_feat(c, "--help").stdout.split()) for c in ("extract", "ask"))
+    assert "--annotations FILE" in extract and "--object PHOTOS" in ask
+    assert "list[" not in extract + ask and "<bool>" not in extract + ask
+
+
+def test_eval_split_test_points_at_the_labelled_test_file(tmp_path) -> None:
+    """`eval --split test` said only "'test' is not one of 'train', 'val'": it now says how to score a test file."""
+    result = snare_feat("eval", tmp_path, "--split", "test")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    text = " ".join(result.stderr.split())
+    assert "'test' is not one of 'train', 'val'" in text and "--annotations FILE" in text, text
+
+
+def test_a_one_seed_sweep_says_one_run_instead_of_a_std_of_zero(tiny_store, tmp_path) -> None:
+    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                        tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu",
+                        "--seeds", "0-0", "--out", tmp_path / "sweep", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    (std,) = [line for line in result.stdout.splitlines() if line.startswith("std")]
+    assert std.split() == ["std", "-", "(1", "run)"]
 
 
 def test_train_json_keeps_stdout_for_the_result_and_epochs_in_percent(tiny_store, tmp_path) -> None:
