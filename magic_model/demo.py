@@ -178,7 +178,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         }
         lap(f"train+eval {model}")
     curves = out / "curves.png"
-    plot_comparison({m: read_metrics(out / "runs" / m) for m in MODELS}, curves)
+    plot_comparison({m: read_metrics(out / "runs" / m) for m in MODELS}, curves, chance=0.5)  # 2 objects an entry
     report = {
         "results": results,
         "curves": str(curves),

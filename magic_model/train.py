@@ -299,7 +299,7 @@ def fit(run: Path, cfg: TrainConfig, *, resuming: bool, progress: bool, stop_aft
             "best": best,
             "encoder": cfg.encoder,  # the group these weights were trained on (check_trained_encoder)
         })
-        plot_curves(history, run / CURVES)
+        plot_curves(history, run / CURVES, chance=1 / cfg.objects)
         check_interrupt()  # matplotlib's first import can swallow a Ctrl-C
         if progress and stats is not None:
             # on stderr, beside the bars: stdout is the result's (train --json prints only the JSON line); accuracies

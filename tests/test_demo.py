@@ -120,3 +120,27 @@ def test_the_demos_training_shows_a_line_per_epoch(tiny_store, tmp_path, capsys,
         ["epoch", "1/2"], ["epoch", "2/2"]]
     train_one(cfg)  # the default: silent (a finished run, re-read)
     assert "epoch" not in capsys.readouterr().err
+
+
+def test_curves_mark_chance_and_the_best_epoch_and_zero_shot_gets_no_empty_loss_plot(tmp_path):
+    """curves.png had no chance level nor the best epoch (the checkpoint eval scores), and a zero-shot run's had an
+    empty loss panel beside one dot per split."""
+    from PIL import Image
+
+    from magic_model.plots import curves_figure, plot_curves
+
+    def epoch(e, acc, loss=0.5):
+        return {"epoch": e, "train_loss": loss, "val_all": acc, "val_visual": acc, "val_blind": acc}
+
+    fig = curves_figure([epoch(1, 0.55), epoch(2, 0.7), epoch(3, 0.6), epoch(4, 0.7)], chance=0.5)
+    labels = [line.get_label() for ax in fig.axes for line in ax.get_lines()]
+    assert "chance (50 %)" in labels and "best epoch 2 (70.0 %)" in labels  # the first of equal bests, as kept
+    zero_shot = curves_figure([epoch(0, 0.6, loss=None)], chance=1 / 3)
+    assert len(zero_shot.axes) == 1 and len(zero_shot.axes[0].patches) == 3  # visual, blind, all: no empty panel
+    assert "chance (33 %)" in [line.get_label() for line in zero_shot.axes[0].get_lines()]
+    plot_curves([epoch(0, 0.6, loss=None)], tmp_path / "curves.png", chance=0.5)
+    with Image.open(tmp_path / "curves.png") as png:
+        assert png.format == "PNG" and png.width < png.height * 1.5  # the one panel, not two side by side
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
