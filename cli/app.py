@@ -6,6 +6,7 @@ import importlib
 import os
 import sys
 import warnings
+from collections.abc import Callable
 
 import typer
 
@@ -52,11 +53,12 @@ def expand_multi_values(argv: list[str]) -> list[str]:
     return out
 
 
-_INTERRUPT_HINT = ["nothing was written"]
+_INTERRUPT_HINT: list[str | Callable[[], str]] = ["nothing was written"]
 
 
-def on_interrupt(hint: str) -> None:
-    """What a command keeps when Ctrl-C stops it, and how to resume: printed with exit code 130."""
+def on_interrupt(hint: str | Callable[[], str]) -> None:
+    """What a command keeps when Ctrl-C stops it, and how to resume: printed with exit code 130. A callable is
+    asked at the interrupt (what is kept depends on how far the command got)."""
     _INTERRUPT_HINT[0] = hint
 
 
@@ -81,7 +83,8 @@ def main() -> None:
             _fail(err)
         code = 130  # a library turned the interrupt into another error (an extension's ImportError)
     if code == 130:  # typer turns KeyboardInterrupt into exit code 130
-        typer.echo(f"interrupted: {_INTERRUPT_HINT[0]}", err=True)
+        hint = _INTERRUPT_HINT[0]
+        typer.echo(f"interrupted: {hint() if callable(hint) else hint}", err=True)
         sys.stdout.flush()
         sys.stderr.flush()
         # Skip interpreter shutdown: the threads Ctrl-C cut short (zarr's loop, decoding) would print their

@@ -87,6 +87,20 @@ def _given_options(ctx: typer.Context, values: dict[str, Any]) -> dict[str, Any]
     return changes
 
 
+def interrupt_hint(out: Path | None) -> str:
+    """What Ctrl-C left of a run (or a seed sweep) in `out`, read at the interrupt: finished epochs only where a
+    checkpoint exists ("finished epochs are kept" before the first one promised what was not there)."""
+    from magic_model.rundir import CONFIG, LAST
+
+    folder = Path(out or ".")
+    runs = [folder, *sorted(folder.glob("seed-*"))]
+    if any((r / LAST).exists() for r in runs):
+        return f"finished epochs are kept in {folder}; continue with `snare-feat train --resume {folder}`"
+    if any((r / CONFIG).exists() for r in runs):
+        return f"no epoch had finished; `snare-feat train --resume {folder}` starts training from the first"
+    return "no epoch had finished and no run was written; run the same command again"
+
+
 def _report_training(result: dict[str, Any], json_out: bool) -> None:
     if json_out:
         typer.echo(json.dumps(result))
@@ -212,7 +226,7 @@ def train_cmd(
 
     mapper = runs_mapper(cluster, parallel, "seeds", device, parse_gpus(gpus))
     if resume is not None:
-        on_interrupt(f"finished epochs are kept in {resume}; continue with `snare-feat train --resume {resume}`")
+        on_interrupt(lambda: interrupt_hint(resume))
         changes = _given_options(ctx, locals())
         result = (resume_sweep(resume, mapper, changes) if is_sweep(resume)
                   else resume_run(resume, progress=progress, changes=changes))
@@ -220,7 +234,7 @@ def train_cmd(
             typer.echo(f"{resume}: {name} {change['was']} -> {change['now']} (recorded in its config)", err=True)
         _report_training(result, json_out)
         return
-    on_interrupt(f"finished epochs are kept in {out}; continue with `snare-feat train --resume {out}`")
+    on_interrupt(lambda: interrupt_hint(out))
     model = model.value
     if (train is None and model != "zero-shot") or val is None or out is None:
         raise BadInputError("train needs --train FILE --val FILE --out RUN_DIR (or --resume RUN_DIR)")

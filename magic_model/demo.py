@@ -85,7 +85,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run every stage (each resumable: a rerun skips finished work) and return the report."""
     from magic_model.evaluate import evaluate
     from magic_model.plots import plot_comparison
-    from magic_model.rundir import read_metrics
+    from magic_model.rundir import METRICS, read_metrics
     from magic_model.sweep import train_one
     from snare_features.encoders import EncoderSpec
     from snare_features.extract import ExtractConfig, run_extract
@@ -100,6 +100,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         stages[stage] = round(time.perf_counter() - started - sum(stages.values()), 1)
 
     out, say = claim_folder(cfg.out, "the demo", DEMO), cfg.say
+    redone: list[str] = []  # the stages that did work (a rerun that finds everything done keeps the old timings)
     bench, folds = out / "benchmark", out / "benchmark" / "folds"
     say(f"[1/5] synthetic benchmark: {cfg.objects} objects, rendered at {cfg.render_size} px -> {bench}")
     synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress)
@@ -132,6 +133,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed),
                 progress=cfg.progress,
             )
+            redone.append("warm-up")
             atomic_write(settings_file, json.dumps(settings).encode())  # after the checkpoint: a kill redoes it
         pretrained = str(checkpoint)
     else:
@@ -152,6 +154,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         )
     )
     lap("extract")
+    if summary.objects_encoded or summary.texts_encoded:
+        redone.append("extract")
     results: dict[str, Any] = {}
     for model in MODELS:
         run = out / "runs" / model
@@ -170,7 +174,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             precision=cfg.precision,
         )
         clear_stale_run(run, train_cfg, say)
-        train_one(train_cfg, progress=cfg.progress)  # an epoch bar and a line per epoch: minutes, not silence
+        before = len(read_metrics(run)) if (run / METRICS).exists() else 0
+        train_one(train_cfg, progress=cfg.progress)
+        if len(read_metrics(run)) != before:
+            redone.append(model)  # an epoch bar and a line per epoch: minutes, not silence
         results[model] = {
             "val": evaluate(run, "val", device=cfg.device),
             "test": evaluate(run, annotations=test_labelled, device=cfg.device),
@@ -189,14 +196,37 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "seconds": round(time.perf_counter() - started),
         "stage_seconds": stages,
     }
+    kept = None if redone else _timings(out / "report.json")
+    if kept is not None:  # nothing was redone: the report keeps the timings of the run that did the work
+        report["seconds"], report["stage_seconds"] = kept
     atomic_write(out / "report.json", json.dumps(report, indent=2).encode())
     say("[5/5] results (best-validation checkpoint; chance = 50%)\n" + format_table(results))
     say(
         f"artefacts: benchmark {bench}/ (meshes, screenshots, folds), features {store}, runs {out / 'runs'}/, "
         f"curves {curves}, report {out / 'report.json'}"
     )
-    say(f"time: {report['seconds']} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()) + ")")
+    if kept is not None:
+        say(f"time: {round(time.perf_counter() - started)} s, every stage found its work done; report.json keeps "
+            f"the timings of the run that did it ({report['seconds']} s)")
+    else:
+        say(f"time: {report['seconds']} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()) + ")")
     return report
+
+
+def _timings(path: Path) -> tuple[int, dict[str, float]] | None:
+    """`seconds` and `stage_seconds` of an earlier report.json, or None where there is none or they are junk (the
+    file is read as untrusted input)."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(old, dict):
+        return None
+    seconds, stages = old.get("seconds"), old.get("stage_seconds")
+    if not isinstance(seconds, (int, float)) or not isinstance(stages, dict) or not all(
+            isinstance(k, str) and isinstance(v, (int, float)) for k, v in stages.items()):
+        return None
+    return seconds, stages
 
 
 def format_table(results: dict[str, Any]) -> str:

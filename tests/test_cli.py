@@ -119,3 +119,25 @@ def test_train_json_keeps_stdout_for_the_result_and_epochs_in_percent(tiny_store
     summary = json.loads(result.stdout)  # the one line on stdout
     (line,) = [line for line in result.stderr.splitlines() if line.startswith("epoch 1/1")]
     assert f"val all {100 * summary['best']['all']:.1f} %" in line and "train acc " in line
+
+
+def test_ctrl_c_before_the_first_epoch_does_not_promise_finished_epochs(tiny_store, tmp_path) -> None:
+    """Ctrl-C while the data loaded said "finished epochs are kept": what the hint says is read at the interrupt,
+    from the run folder (a checkpoint, only a config, nothing), for a run and for a seed sweep."""
+    import shutil
+
+    from cli.train_cmds import interrupt_hint
+    from magic_model.config import TrainConfig
+    from magic_model.train import train
+
+    assert "no run was written" in interrupt_hint(tmp_path / "nothing")
+    run = tmp_path / "sweep" / "seed-0"
+    train(TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(run),
+                      store=str(tiny_store.store_path), epochs=1, warmup_steps=5, device="cpu"), progress=False)
+    for folder in (run, tmp_path / "sweep"):
+        assert interrupt_hint(folder).startswith(f"finished epochs are kept in {folder}")
+    started = tmp_path / "started"
+    started.mkdir()
+    shutil.copy(run / "config.json", started / "config.json")  # killed after config.json, before epoch 1
+    hint = interrupt_hint(started)
+    assert "no epoch had finished" in hint and f"train --resume {started}" in hint and "kept" not in hint

@@ -34,8 +34,12 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
     assert said[-1].startswith("time: ") and set(report["stage_seconds"]) == {
         "synth+render", "warm-up", "extract", "train+eval magic", "train+eval match"}
 
-    again = run_demo(cfg)  # every stage finds its work done
+    said.clear()
+    again = run_demo(cfg)  # every stage finds its work done: report.json keeps the timings of the run that did it
     assert again["results"] == report["results"]
+    kept = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert (kept["seconds"], kept["stage_seconds"]) == (report["seconds"], report["stage_seconds"])
+    assert "every stage found its work done" in said[-1]
 
     said.clear()  # other settings: the warm-up and both runs are redone, not silently reused or resumed
     changed = run_demo(dataclasses.replace(cfg, warmup_steps=3, epochs=2))
