@@ -216,7 +216,9 @@ def info(store: StoreOpt = DEFAULT_STORE,
                    f"  objects {g['n_objects']} x views {g['n_views']} x {g['image_dim']}  | texts {g['n_texts']} "
                    f"x tokens {g['max_tokens']} x {g['text_width']}  | {g['dtype']}, "
                    f"{g['bytes_on_disk'] / 2**20:.1f} MiB, bad objects {g['n_bad_objects']}, "
-                   f"{'complete' if g['complete'] else 'INCOMPLETE (' + g['resume'] + ')'}")
+                   f"{'complete' if g['complete'] else 'INCOMPLETE (' + g['resume'] + ')'}"
+                   + (f"\n  {g['n_photos']} photos cached by `ask --store` (not counted as objects)"
+                      if g.get("n_photos") else ""))
         if g["n_bad_objects"]:
             typer.echo(f"  {g['n_bad_objects']} bad object(s), left out (`snare-feat verify` names them): fix their "
                        "files, then rerun the extract command with --retry-bad to encode them and nothing else")

@@ -61,8 +61,8 @@ from snare_features.sources import (
     open_image,
     to_rgb,
 )
+from snare_features.store.summary import PHOTO_PREFIX  # object ids of cached photos (info counts them apart)
 
-PHOTO_PREFIX = "photo-"  # object ids of cached user photos (ShapeNetSem ids are 32 hex digits)
 PHOTO_SUFFIXES = IMAGE_SUFFIXES  # sources.list_images: one rule for photos and --views-dir views
 ENCODE_BATCH = 64  # images per encoder forward pass, as extraction's default
 DECODE_THREADS = 4  # at most, fewer on fewer cores

@@ -548,3 +548,18 @@ def test_ask_on_a_screenshot_folder_uses_the_runs_views_and_names_them(runs, ent
     assert grounder.which(pairs[1]["annotation"], arrays).views == [14, 14]
     with pytest.raises(BadInputError, match="not named <id>-<view>.png"):
         Grounder.load(runs["magic"], device="cpu", views=(6, 7)).which("the red one", arrays)
+
+
+def test_info_counts_photos_cached_by_ask_apart_from_benchmark_objects(runs, tiny_store, tmp_path: Path) -> None:
+    """`ask --store` rows (ids photo-<hash>) were counted by `info` as the group's benchmark objects."""
+    ids = sorted(p.name for p in tiny_store.screenshots.iterdir())[:2]
+    store = tmp_path / "photos.zarr"
+    asked = snare_feat("ask", runs["match"], "the small one", "--object", tiny_store.screenshots / ids[0], "--object",
+                       tiny_store.screenshots / ids[1], "--store", store, "--device", "cpu", "--json")
+    assert asked.returncode == 0, asked.stderr
+    (group,) = json.loads(snare_feat("info", "--store", store, "--json").stdout)
+    assert (group["n_objects"], group["n_photos"]) == (0, 16)
+    assert "16 photos cached by `ask --store`" in snare_feat("info", "--store", store).stdout
+    (own,) = json.loads(snare_feat("info", "--store", tiny_store.store_path, "--json").stdout)
+    assert own["n_photos"] == 0 and own["n_objects"] == len(FeatureStore(tiny_store.store_path).group(
+        tiny_store.key).rows("object"))

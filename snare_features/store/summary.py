@@ -16,18 +16,23 @@ from snare_features.store.schema import KINDS, LEGACY_SOURCE, VALID_ARRAYS
 IMAGE_ARRAYS = ("object_id", "image")
 TEXT_ARRAYS = ("text", "text_tokens", "text_length", "text_token_id", "text_pooled")
 FLOAT_ARRAYS = ("image", "text_tokens", "text_pooled")
+# Object ids of the photos `ask --store` caches in a run's group (magic_model.grounder): not benchmark objects.
+PHOTO_PREFIX = "photo-"
 
 
 def describe_group(group: GroupReader) -> dict[str, Any]:
     """One encoder group's counts, shapes, dtype, size on disk and completeness."""
     fs, root = group.store.fs, group.store.root
+    objects = group.rows("object")
+    photos = sum(1 for object_id in objects if str(object_id).startswith(PHOTO_PREFIX))
     return {
         "key": group.key,
         "model": group.attrs.get("model"),
         "pretrained": group.attrs.get("pretrained"),
         "precision": group.attrs.get("precision"),
         "views": group.attrs.get("views"),
-        "n_objects": len(group.rows("object")),
+        "n_objects": len(objects) - photos,
+        "n_photos": photos,  # cached by `ask --store`, one row each
         "n_views": group.n_views,
         "image_dim": group.image_dim,
         "n_texts": len(group.rows("text")),
