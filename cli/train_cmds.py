@@ -228,7 +228,7 @@ def train_cmd(
     if resume is not None:
         on_interrupt(lambda: interrupt_hint(resume))
         changes = _given_options(ctx, locals())
-        result = (resume_sweep(resume, mapper, changes) if is_sweep(resume)
+        result = (resume_sweep(resume, mapper, changes, progress) if is_sweep(resume)
                   else resume_run(resume, progress=progress, changes=changes))
         for name, change in result.get("changed", {}).items():
             typer.echo(f"{resume}: {name} {change['was']} -> {change['now']} (recorded in its config)", err=True)
@@ -259,7 +259,8 @@ def train_cmd(
         device=device,
         precision=precision.value if precision else "auto",
     ).resolved()
-    result = sweep(cfg, parse_seeds(seeds), mapper) if seeds is not None else train_run(cfg, progress=progress)
+    result = (sweep(cfg, parse_seeds(seeds), mapper, progress) if seeds is not None
+              else train_run(cfg, progress=progress))
     _report_training(result, json_out)
 
 

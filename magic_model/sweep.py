@@ -65,8 +65,11 @@ def seed_configs(config: TrainConfig, seeds: Sequence[int]) -> list[TrainConfig]
     return [replace(config, seed=s, out=str(Path(config.out) / f"seed-{s}")) for s in seeds]
 
 
-def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map) -> dict[str, Any]:
-    """Train every seed (through `mapper`: the builtin map, or a cluster's) and write `OUT/summary.json`."""
+def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map, progress: bool = True) -> dict[str, Any]:
+    """Train every seed (through `mapper`: the builtin map, or a cluster's) and write `OUT/summary.json`.
+    `progress`: one bar over the seeds (each finished run a step; hidden where stderr is not a terminal)."""
+    from tqdm import tqdm
+
     if not seeds:
         raise BadInputError("--seeds: no seed given")
     out = claim_folder(config.out, "a seed sweep", "train --seeds", ours=is_sweep)
@@ -76,18 +79,19 @@ def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map) -> di
         if (Path(run_config.out) / CONFIG).exists():
             check_same_options(Path(run_config.out), run_config)
     atomic_write(out / SWEEP, json.dumps({"config": config.to_dict(), "seeds": list(seeds)}).encode())
-    runs = list(mapper(train_one, seed_configs(config, seeds)))
+    runs = list(tqdm(mapper(train_one, seed_configs(config, seeds)), total=len(seeds), desc="seeds", unit="run",
+                     disable=None if progress else True))
     return write_summary(out, runs)
 
 
-def resume_sweep(sweep_dir: str | Path, mapper: Mapper = map, changes: dict[str, Any] | None = None
-                 ) -> dict[str, Any]:
+def resume_sweep(sweep_dir: str | Path, mapper: Mapper = map, changes: dict[str, Any] | None = None,
+                 progress: bool = True) -> dict[str, Any]:
     """Finish every seed of a sweep started with `sweep` (finished seeds are only re-read); `changes` as
     for `train.resume` (more epochs for every seed)."""
     config, seeds = read_sweep(sweep_dir)
     config = replace(config, out=str(Path(sweep_dir).resolve()))  # where it is now, never where sweep.json says
     config, changed = config.resolved().with_changes(changes or {}, str(Path(sweep_dir) / SWEEP))
-    summary = sweep(config, seeds, mapper)
+    summary = sweep(config, seeds, mapper, progress)
     return {**summary, "changed": changed} if changed else summary
 
 
