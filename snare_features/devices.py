@@ -1,6 +1,7 @@
 """The one parser of `--device` and `--precision`, shared by the encoder (extraction, ask), the trainer and the CLI:
-a value is accepted or refused the same way everywhere, at parse time, with the accepted forms. Torch-free until a
-device is resolved (the CLI checks values before anything heavy loads)."""
+a value is accepted or refused the same way everywhere, at parse time, with the accepted forms; and the one rule of
+`--precision auto` (`auto_precision`: the device's native precision). Torch-free until a device or a precision is
+resolved (the CLI checks values before anything heavy loads)."""
 
 from __future__ import annotations
 
