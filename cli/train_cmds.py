@@ -90,11 +90,11 @@ def _given_options(ctx: typer.Context, values: dict[str, Any]) -> dict[str, Any]
 def interrupt_hint(out: Path | None) -> str:
     """What Ctrl-C left of a run (or a seed sweep) in `out`, read at the interrupt: finished epochs only where a
     checkpoint exists ("finished epochs are kept" before the first one promised what was not there)."""
-    from magic_model.rundir import CONFIG, LAST
+    from magic_model.rundir import CONFIG, LAST, METRICS
 
     folder = Path(out or ".")
     runs = [folder, *sorted(folder.glob("seed-*"))]
-    if any((r / LAST).exists() for r in runs):
+    if any((r / LAST).exists() or (r / METRICS).is_file() and (r / METRICS).stat().st_size for r in runs):
         return f"finished epochs are kept in {folder}; continue with `snare-feat train --resume {folder}`"
     if any((r / CONFIG).exists() for r in runs):
         return f"no epoch had finished; `snare-feat train --resume {folder}` starts training from the first"
