@@ -18,7 +18,7 @@ ObjectOpt = Annotated[list[str] | None, typer.Option("--object", metavar="PHOTOS
     "The photos of one object: a folder (every PNG/JPEG in it, sorted), a quoted glob ('shots/a/*.jpg') or one "
     "file. Give it once per object, 2 or more objects; any number of photos per object (all models pool an "
     "object's views with a max). Which of them are used: see --views."))]
-ViewsOpt = Annotated[str, typer.Option(help=(
+ViewsOpt = Annotated[str, typer.Option(metavar="run|all|VIEWS", help=(
     "Which photos of each object are used. run: the run's own views (e.g. 6-13) where an object's files are "
     "ShapeNetSem screenshots named <id>-<k>.png holding all of them, as train and eval use them; otherwise every "
     "photo. all: every photo. '6-13' or '0,2,6-9': those views' <id>-<k>.png files (each must be there)."))]
