@@ -27,6 +27,7 @@ def curves_figure(metrics: Sequence[dict[str, Any]], chance: float | None = None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     epochs = [m["epoch"] for m in metrics]
     trained = [m for m in metrics if m.get("train_loss") is not None]
@@ -52,6 +53,11 @@ def curves_figure(metrics: Sequence[dict[str, Any]], chance: float | None = None
                            label=f"best epoch {best['epoch']} ({100 * best['val_all']:.1f} %)")
         ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="validation accuracy")
         axes = [ax_loss, ax_acc]
+        for ax in axes:  # epochs are whole numbers (one epoch gave ticks at 0.96, 0.98, ...)
+            if len(epochs) <= 15:
+                ax.set_xticks(epochs)
+            else:
+                ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if chance is not None:
         ax_acc.axhline(100 * chance, color="black", linestyle="--", linewidth=1, label=f"chance ({100 * chance:.0f} %)")
     for ax in axes:
