@@ -28,7 +28,7 @@ def extract(
     screenshots: Annotated[Path | None, typer.Option(help="ShapeNetSem screenshots: <DIR>/<id>/<id>-<k>.png.")] = None,
     views_dir: Annotated[Path | None, typer.Option(
         help="Generic layout instead: <DIR>/<id>/*.png (or JPEG ...), in natural order (2.png before 10.png).")] = None,
-    annotations: Annotated[list[Path] | None, typer.Option(
+    annotations: Annotated[list[Path] | None, typer.Option(metavar="FILE",
         help="SNARE annotation file(s); their objects and texts are encoded. Repeat the option for several. "
              "Without any, every object folder is encoded.")] = None,
     views: Annotated[str | None, typer.Option(
@@ -44,7 +44,9 @@ def extract(
     store: StoreOpt = DEFAULT_STORE,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda | cuda:N", callback=check_device)] = "auto",
     precision: Annotated[Precision | None, typer.Option(
-        help="Autocast precision; bf16 is ~3x faster on CPU. [default: fp32]")] = None,
+        help="Autocast precision, recorded in the group (part of its key). auto: bf16 on CUDA and on CPUs with native "
+             "bf16 (AVX512-BF16 or AMX), fp32 on other CPUs, where bf16 is emulated and slower (an AMD EPYC without "
+             "AVX-512 extracted 62 images/s in bf16 against 138 in fp32). [default: auto]")] = None,
     dtype: Annotated[Dtype | None, typer.Option(help="Stored dtype. [default: float16]")] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Images per forward pass.")] = 64,
     workers: Annotated[int | None, typer.Option(
@@ -140,7 +142,9 @@ def info(store: StoreOpt = DEFAULT_STORE,
                    f"  objects {g['n_objects']} x views {g['n_views']} x {g['image_dim']}  | texts {g['n_texts']} "
                    f"x tokens {g['max_tokens']} x {g['text_width']}  | {g['dtype']}, "
                    f"{g['bytes_on_disk'] / 2**20:.1f} MiB, bad objects {g['n_bad_objects']}, "
-                   f"{'complete' if g['complete'] else 'INCOMPLETE (' + g['resume'] + ')'}")
+                   f"{'complete' if g['complete'] else 'INCOMPLETE (' + g['resume'] + ')'}"
+                   + (f"\n  {g['n_photos']} photos cached by `ask --store` (not counted as objects)"
+                      if g.get("n_photos") else ""))
         if g["extracted_on"]:
             typer.echo("  extracted on: " + "; ".join(f"{device}: {c['objects']} objects, {c['texts']} texts"
                                                       for device, c in g["extracted_on"].items()))

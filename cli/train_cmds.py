@@ -13,7 +13,7 @@ import typer
 
 from cli.app import app, on_interrupt
 from cli.choices import MODEL_HELP, DataOrder, ModelName, PredictionFormat, Split, parse_seeds
-from cli.options import DeviceOpt, GpusOpt, JsonOpt, PrecisionOpt, RunDir, StoreOpt
+from cli.options import DeviceOpt, GpusOpt, JsonOpt, PrecisionOpt, RunDir, RunPrecisionOpt, StoreOpt
 from magic_model.config import DEFAULT_STORE, EVAL_VIEW_DRAWS, absolute
 from magic_model.hparams import MagicConfig
 from magic_model.registry import MODELS, model_entry
@@ -44,6 +44,20 @@ def _given_options(ctx: typer.Context, values: dict[str, Any]) -> dict[str, Any]
     return resume_changes({name: values[name] for name in given})
 
 
+def interrupt_hint(out: Path | None) -> str:
+    """What Ctrl-C left of a run (or a seed sweep) in `out`, read at the interrupt: finished epochs only where a
+    checkpoint exists ("finished epochs are kept" before the first one promised what was not there)."""
+    from magic_model.rundir import CONFIG, LAST, METRICS
+
+    folder = Path(out or ".")
+    runs = [folder, *sorted(folder.glob("seed-*"))]
+    if any((r / LAST).exists() or (r / METRICS).is_file() and (r / METRICS).stat().st_size for r in runs):
+        return f"finished epochs are kept in {folder}; continue with `snare-feat train --resume {folder}`"
+    if any((r / CONFIG).exists() for r in runs):
+        return f"no epoch had finished; `snare-feat train --resume {folder}` starts training from the first"
+    return "no epoch had finished and no run was written; run the same command again"
+
+
 def _report_training(result: dict[str, Any], json_out: bool) -> None:
     if json_out:
         typer.echo(json.dumps(result))
@@ -51,7 +65,10 @@ def _report_training(result: dict[str, Any], json_out: bool) -> None:
         for run in result["runs"]:
             typer.echo(_accuracy_line(f"seed {run['seed']}", run["best"]))
         typer.echo(_accuracy_line("mean", result["mean"]))
-        typer.echo(_accuracy_line("std", result["std"]))
+        if len(result["runs"]) > 1:
+            typer.echo(_accuracy_line("std", result["std"]))
+        else:  # one seed has no spread: a std of 0.0 would claim one
+            typer.echo(f"{'std':<12} - (1 run)")
     else:
         typer.echo(
             f"{result['run_dir']}: {result['epochs_done']}/{result['epochs']} epochs, "
@@ -166,15 +183,15 @@ def train_cmd(
 
     mapper = runs_mapper(cluster, parallel, "seeds", device, parse_gpus(gpus))
     if resume is not None:
-        on_interrupt(f"finished epochs are kept in {resume}; continue with `snare-feat train --resume {resume}`")
+        on_interrupt(lambda: interrupt_hint(resume))
         changes = _given_options(ctx, locals())
-        result = (resume_sweep(resume, mapper, changes) if is_sweep(resume)
+        result = (resume_sweep(resume, mapper, changes, progress) if is_sweep(resume)
                   else resume_run(resume, progress=progress, changes=changes))
         for name, change in result.get("changed", {}).items():
             typer.echo(f"{resume}: {name} {change['was']} -> {change['now']} (recorded in its config)", err=True)
         _report_training(result, json_out)
         return
-    on_interrupt(f"finished epochs are kept in {out}; continue with `snare-feat train --resume {out}`")
+    on_interrupt(lambda: interrupt_hint(out))
     model = model.value
     if (train is None and model_entry(model).trains) or val is None or out is None:
         raise BadInputError("train needs --train FILE --val FILE --out RUN_DIR (or --resume RUN_DIR)")
@@ -198,21 +215,32 @@ def train_cmd(
         data_order=data_order.value,
         seed=seed or 0,
         device=device,
-        precision=precision.value if precision else None,
+        precision=precision.value if precision else "auto",
     ).resolved()
-    result = sweep(cfg, parse_seeds(seeds), mapper) if seeds is not None else train_run(cfg, progress=progress)
+    result = (sweep(cfg, parse_seeds(seeds), mapper, progress) if seeds is not None
+              else train_run(cfg, progress=progress))
     _report_training(result, json_out)
+
+
+def _check_split(value: str) -> str:
+    """--split: a split the run records; `test` gets the way to score one (SNARE's test.json has no labels)."""
+    if value not in {s.value for s in Split}:
+        hint = (": a run records no test file, and SNARE's test.json hides its labels; score a labelled test file "
+                "with --annotations FILE (the demo writes folds/test_labelled.json)") if value == "test" else ""
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(repr(s.value) for s in Split)}{hint}")
+    return value
 
 
 @app.command("eval")
 def eval_cmd(
     run_dir: RunDir,
-    split: Annotated[Split, typer.Option(help="The annotation file recorded in the run's config.")] = Split.val,
+    split: Annotated[str, typer.Option(metavar="[train|val]", callback=_check_split, help=(
+        "The annotation file recorded in the run's config."))] = Split.val.value,
     annotations: Annotated[
         Path | None, typer.Option(help="Evaluate on this annotation file instead.")
     ] = None,
     device: DeviceOpt = "auto",
-    precision: PrecisionOpt = None,
+    precision: RunPrecisionOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Accuracy (visual, blind, all) of a run's best-validation checkpoint.
@@ -225,11 +253,11 @@ def eval_cmd(
     """
     from magic_model.evaluate import evaluate
 
-    acc = evaluate(run_dir, split.value, annotations, device=device, precision=precision.value if precision else None)
+    acc = evaluate(run_dir, split, annotations, device=device, precision=precision.value if precision else None)
     if json_out:
         typer.echo(json.dumps(acc))
     else:
-        typer.echo(_accuracy_line(str(annotations or split.value), acc) + f"  (n = {acc['n']})")
+        typer.echo(_accuracy_line(str(annotations or split), acc) + f"  (n = {acc['n']})")
 
 
 @app.command("predict")
@@ -241,7 +269,7 @@ def predict_cmd(
         "--format", help="leaderboard: the file the SNARE leaderboard scores, {\"0\": [...], ..., \"7\": [...]} "
         "as SNARE's code writes it; flat: one list.")] = PredictionFormat.leaderboard,
     device: DeviceOpt = "auto",
-    precision: PrecisionOpt = None,
+    precision: RunPrecisionOpt = None,
 ) -> None:
     """Predict every entry of a SNARE file; by default write the file the SNARE leaderboard scores.
 

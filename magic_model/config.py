@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from magic_model.registry import DEFAULT_MODEL, model_entry
-from snare_features.devices import check_device, check_precision
+from snare_features.devices import AUTO, check_device, check_precision
 from snare_features.errors import BadInputError
 from snare_features.store import DEFAULT_STORE
 
@@ -54,7 +54,9 @@ class TrainConfig:
     label_smoothing: float = 0.1
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N; where a session ran is recorded in config.json's sessions
-    precision: str | None = None  # fp32 | bf16 | fp16 autocast; None: bf16 on CUDA, fp32 on CPU
+    # auto | fp32 | bf16 | fp16 autocast. auto (devices.auto_precision) is made concrete when the run starts and
+    # config.json records that; None (runs recorded before auto): bf16 on CUDA, fp32 on CPU, every session
+    precision: str | None = AUTO
     eval_seed: int = 0  # fixes views / second objects / distractors at evaluation, the same for every seed
 
     def resolved(self) -> TrainConfig:
@@ -112,7 +114,9 @@ class TrainConfig:
         """`{name: (this config's value, the given one)}` for each given option (a field, or a model option by its
         own name) whose value differs."""
         current = {**dataclasses.asdict(self), **self.options}  # model options are given like the others
-        return {k: (current.get(k), v) for k, v in options.items() if current.get(k) != v}
+        # precision auto asks for no setting but the device's native one: whatever a run made of it is that
+        return {k: (current.get(k), v) for k, v in options.items()
+                if current.get(k) != v and not (k == "precision" and v == AUTO)}
 
     def with_changes(self, options: dict[str, Any], where: str) -> tuple[TrainConfig, dict[str, Any]]:
         """The config of a resumed run given `options` again: equal values are fine, `epochs` may change
@@ -126,6 +130,19 @@ class TrainConfig:
                                 "for other options")
         cfg = dataclasses.replace(self, **{k: new for k, (_, new) in differ.items()}).resolved()
         return cfg, {k: {"was": old, "now": new} for k, (old, new) in differ.items()}
+
+
+def warmup_warning(cfg: TrainConfig, train_entries: int) -> str | None:
+    """A line when the LR warm-up outlasts the whole run (the learning rate then never reaches --lr), else None.
+    The paper's 10,000 steps fit SNARE's 39,104 training entries (611 steps an epoch, 75 epochs); a small
+    benchmark's run can be shorter than its warm-up. The value is kept as given: the user decides."""
+    steps = cfg.epochs * -(-train_entries // cfg.batch_size)
+    if not cfg.warmup_steps or cfg.warmup_steps <= steps:
+        return None
+    return (f"--warmup-steps {cfg.warmup_steps} is longer than the whole run ({cfg.epochs} epochs x "
+            f"{-(-train_entries // cfg.batch_size)} batches = {steps} steps): the learning rate ends at "
+            f"{100 * steps / cfg.warmup_steps:.2g} % of --lr {cfg.lr:g}; give --warmup-steps {steps} or fewer to "
+            "reach it")
 
 
 def _moved_options(values: dict[str, Any], where: str) -> dict[str, Any]:

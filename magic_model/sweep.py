@@ -19,15 +19,16 @@ SWEEP, SUMMARY = "sweep.json", "summary.json"
 Mapper = Callable[[Callable[[TrainConfig], dict[str, Any]], Iterable[TrainConfig]], Iterable[dict[str, Any]]]
 
 
-def train_one(config: TrainConfig) -> dict[str, Any]:
+def train_one(config: TrainConfig, progress: bool = False) -> dict[str, Any]:
     """Train (or resume, if it was started with the same options) one run; top-level and picklable, for any map
-    (dask too). A run there trained with other options is refused, never reported as this one (nor deleted)."""
+    (dask too). A run there trained with other options is refused, never reported as this one (nor deleted).
+    `progress`: the epoch bar and a line per epoch (one run in the foreground, as the demo's)."""
     from magic_model.train import resume, train
 
     if (Path(config.out) / CONFIG).exists():
         check_same_options(Path(config.out), config)
-        return resume(config.out, progress=False, changes={"epochs": config.epochs})
-    return train(config, progress=False)
+        return resume(config.out, progress=progress, changes={"epochs": config.epochs})
+    return train(config, progress=progress)
 
 
 def check_same_options(run: Path, config: TrainConfig) -> None:
@@ -64,8 +65,11 @@ def seed_configs(config: TrainConfig, seeds: Sequence[int]) -> list[TrainConfig]
     return [replace(config, seed=s, out=str(Path(config.out) / f"seed-{s}")) for s in seeds]
 
 
-def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map) -> dict[str, Any]:
-    """Train every seed (through `mapper`: the builtin map, or a cluster's) and write `OUT/summary.json`."""
+def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map, progress: bool = True) -> dict[str, Any]:
+    """Train every seed (through `mapper`: the builtin map, or a cluster's) and write `OUT/summary.json`.
+    `progress`: one bar over the seeds (each finished run a step; hidden where stderr is not a terminal)."""
+    from tqdm import tqdm
+
     if not seeds:
         raise BadInputError("--seeds: no seed given")
     out = claim_folder(config.out, "a seed sweep", "train --seeds", ours=is_sweep)
@@ -75,18 +79,19 @@ def sweep(config: TrainConfig, seeds: Sequence[int], mapper: Mapper = map) -> di
         if (Path(run_config.out) / CONFIG).exists():
             check_same_options(Path(run_config.out), run_config)
     atomic_write(out / SWEEP, json.dumps({"config": config.to_dict(), "seeds": list(seeds)}).encode())
-    runs = list(mapper(train_one, seed_configs(config, seeds)))
+    runs = list(tqdm(mapper(train_one, seed_configs(config, seeds)), total=len(seeds), desc="seeds", unit="run",
+                     disable=None if progress else True))
     return write_summary(out, runs)
 
 
-def resume_sweep(sweep_dir: str | Path, mapper: Mapper = map, changes: dict[str, Any] | None = None
-                 ) -> dict[str, Any]:
+def resume_sweep(sweep_dir: str | Path, mapper: Mapper = map, changes: dict[str, Any] | None = None,
+                 progress: bool = True) -> dict[str, Any]:
     """Finish every seed of a sweep started with `sweep` (finished seeds are only re-read); `changes` as
     for `train.resume` (more epochs for every seed)."""
     config, seeds = read_sweep(sweep_dir)
     config = replace(config, out=str(Path(sweep_dir).resolve()))  # where it is now, never where sweep.json says
     config, changed = config.resolved().with_changes(changes or {}, str(Path(sweep_dir) / SWEEP))
-    summary = sweep(config, seeds, mapper)
+    summary = sweep(config, seeds, mapper, progress)
     return {**summary, "changed": changed} if changed else summary
 
 

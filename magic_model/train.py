@@ -10,7 +10,9 @@ checkpoint.
 from __future__ import annotations
 
 import math
+import sys
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -19,7 +21,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from magic_model.config import TrainConfig
+from magic_model.config import TrainConfig, warmup_warning
 from magic_model.data import Batch, SnareDataset, open_split
 from magic_model.device import autocast, grad_scaler, resolve_device, resolve_precision, to_cpu
 from magic_model.evaluate import accuracy
@@ -42,6 +44,7 @@ from magic_model.rundir import (
     truncate_metrics,
     write_config,
 )
+from snare_features.devices import AUTO
 from snare_features.errors import BadInputError, TrainingError
 from snare_features.fileio import claim_folder, remove_stale_temps
 from snare_features.interrupts import check as check_interrupt
@@ -165,7 +168,7 @@ def train_epoch(
         if len(pending) == CHECK_EVERY or step == n_batches - 1:
             read_back()
             steps_before = step + 1
-            bar.set_postfix(loss=f"{total_loss / seen:.4f}", acc=f"{int(correct) / seen:.3f}", refresh=False)
+            bar.set_postfix(loss=f"{total_loss / seen:.4f}", acc=f"{100 * int(correct) / seen:.1f}%", refresh=False)
         bar.update()
     bar.close()
     return EpochStats(total_loss / seen, int(correct) / seen, seen, time.perf_counter() - start, data_seconds)
@@ -217,6 +220,8 @@ def fit(run: Path, cfg: TrainConfig, *, recorded: Run | None, progress: bool, st
     dims = {"image_dim": val_set.image_dim, "text_width": val_set.text_width, "embed_dim": val_set.embed_dim}
     device = resolve_device(cfg.device)
     precision = resolve_precision(cfg.precision, device)
+    if cfg.precision == AUTO:  # a new run records what auto is on this device (a resumed one has it recorded)
+        cfg = replace(cfg, precision=precision)
     for dataset in (val_set, train_set):
         if dataset is not None:
             dataset.to(device)
@@ -230,6 +235,8 @@ def fit(run: Path, cfg: TrainConfig, *, recorded: Run | None, progress: bool, st
     session = {"device": str(device), "precision": precision, "torch": torch.__version__,
                **device_record(), "from_epoch": 0}  # where and how this call trains: a resumed run may move
     if not resuming:
+        if train_set is not None and (warning := warmup_warning(cfg, len(train_set))):
+            warnings.warn(warning, stacklevel=2)
         write_config(run, {
             "config": cfg.to_dict(), "n_parameters": n_parameters(model), "encoder": val_set.encoder,
             "store": cfg.store, "dims": dims, "train_entries": len(train_set) if train_set is not None else 0,
@@ -293,9 +300,12 @@ def fit(run: Path, cfg: TrainConfig, *, recorded: Run | None, progress: bool, st
             "best": best,
             "encoder": cfg.encoder,  # the group these weights were trained on (check_trained_encoder)
         })
-        plot_curves(history, run / CURVES)
+        plot_curves(history, run / CURVES, chance=1 / cfg.objects)
         check_interrupt()  # matplotlib's first import can swallow a Ctrl-C
         if progress and stats is not None:
-            tqdm.write(f"epoch {epoch}/{cfg.epochs}  loss {stats.loss:.4f}  train acc {stats.accuracy:.3f}  "
-                       f"val all {val['all']:.3f}  ({stats.samples / stats.seconds:.0f} samples/s)")
+            # on stderr, beside the bars: stdout is the result's (train --json prints only the JSON line); accuracies
+            # in percent, as the summary prints them
+            tqdm.write(f"epoch {epoch}/{cfg.epochs}  loss {stats.loss:.4f}  train acc {100 * stats.accuracy:.1f} %  "
+                       f"val all {100 * val['all']:.1f} %  ({stats.samples / stats.seconds:.0f} samples/s)",
+                       file=sys.stderr)
     return summarize(run, cfg.to_dict(), history, n_parameters(model))

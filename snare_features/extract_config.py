@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from snare_features.devices import AUTO
 from snare_features.encoders import Encoder, EncoderSpec
 from snare_features.errors import BadInputError
 from snare_features.extract import ExtractConfig
@@ -43,7 +44,8 @@ def extract_config(*, screenshots: str | Path | None = None, views_dir: str | Pa
                    pretrained: str | None = None, precision: str | None = None, dtype: str | None = None,
                    device: str = "auto", max_pixels: int = DEFAULT_MAX_PIXELS, **settings: Any) -> ExtractConfig:
     """A new encoder group's extract: ShapeNetSem `screenshots` or a generic `views_dir`, and/or `annotations`.
-    Encoder options left out (None) take `EncoderSpec`'s defaults, `views` `ViewSource`'s and `dtype`
+    Encoder options left out (None) take `EncoderSpec`'s defaults (but precision auto, which the encoder resolves),
+    `views` `ViewSource`'s and `dtype`
     `ExtractConfig`'s; `settings` are the other `ExtractConfig` fields (store, batch_size, workers, force ...)."""
     root, layout = _views_root(screenshots, views_dir, annotations)
     spec = EncoderSpec(device=device)
@@ -52,7 +54,7 @@ def extract_config(*, screenshots: str | Path | None = None, views_dir: str | Pa
         source = ViewSource(root, layout=layout, max_pixels=max_pixels,
                             **({"views": _view_numbers(views)} if views is not None else {}))
     encoder = EncoderSpec(spec.model if model is None else model, spec.pretrained if pretrained is None else pretrained,
-                          device, spec.precision if precision is None else precision)
+                          device, AUTO if precision is None else precision)  # extract's default: the device's native
     return ExtractConfig(source=source, annotations=[Path(a) for a in annotations], encoder=encoder,
                          **({"dtype": dtype} if dtype is not None else {}), **settings)
 

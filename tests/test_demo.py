@@ -34,8 +34,12 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
     assert said[-1].startswith("time: ") and set(report["stage_seconds"]) == {
         "synth+render", "warm-up", "extract", "train+eval magic", "train+eval match"}
 
-    again = run_demo(cfg)  # every stage finds its work done
+    said.clear()
+    again = run_demo(cfg)  # every stage finds its work done: report.json keeps the timings of the run that did it
     assert again["results"] == report["results"]
+    kept = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert (kept["seconds"], kept["stage_seconds"]) == (report["seconds"], report["stage_seconds"])
+    assert "every stage found its work done" in said[-1]
 
     said.clear()  # other settings: the warm-up and both runs are redone, not silently reused or resumed
     changed = run_demo(dataclasses.replace(cfg, warmup_steps=3, epochs=2))
@@ -104,3 +108,43 @@ def test_demo_into_a_folder_that_is_not_ours_is_refused(tmp_path):
     (theirs / "report.json").write_text("a user's file")
     one_line_error(snare_feat("demo", "--out", theirs), f"{theirs}: not empty and not made by snare-feat")
     assert [p.name for p in theirs.iterdir()] == ["report.json"]
+
+
+def test_the_demos_training_shows_a_line_per_epoch(tiny_store, tmp_path, capsys, one_torch_thread):
+    """The demo trained each model for minutes without a word (train_one always ran silent): it now shows the
+    epoch bar and one line per epoch (on stderr), as `train` does; sweeps and studies keep theirs quiet."""
+    from magic_model.config import TrainConfig
+    from magic_model.sweep import train_one
+
+    cfg = TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(tmp_path / "run"),
+                      store=str(tiny_store.store_path), epochs=2, batch_size=64, warmup_steps=5, device="cpu")
+    train_one(cfg, progress=True)
+    err = capsys.readouterr().err
+    assert [line.split()[:2] for line in err.splitlines() if line.startswith("epoch ") and "val all" in line] == [
+        ["epoch", "1/2"], ["epoch", "2/2"]]
+    train_one(cfg)  # the default: silent (a finished run, re-read)
+    assert "epoch" not in capsys.readouterr().err
+
+
+def test_curves_mark_chance_and_the_best_epoch_and_zero_shot_gets_no_empty_loss_plot(tmp_path):
+    """curves.png had no chance level nor the best epoch (the checkpoint eval scores), and a zero-shot run's had an
+    empty loss panel beside one dot per split."""
+    from PIL import Image
+
+    from magic_model.plots import curves_figure, plot_curves
+
+    def epoch(e, acc, loss=0.5):
+        return {"epoch": e, "train_loss": loss, "val_all": acc, "val_visual": acc, "val_blind": acc}
+
+    fig = curves_figure([epoch(1, 0.55), epoch(2, 0.7), epoch(3, 0.6), epoch(4, 0.7)], chance=0.5)
+    labels = [line.get_label() for ax in fig.axes for line in ax.get_lines()]
+    assert "chance (50 %)" in labels and "best epoch 2 (70.0 %)" in labels  # the first of equal bests, as kept
+    zero_shot = curves_figure([epoch(0, 0.6, loss=None)], chance=1 / 3)
+    assert len(zero_shot.axes) == 1 and len(zero_shot.axes[0].patches) == 3  # visual, blind, all: no empty panel
+    assert "chance (33 %)" in [line.get_label() for line in zero_shot.axes[0].get_lines()]
+    plot_curves([epoch(0, 0.6, loss=None)], tmp_path / "curves.png", chance=0.5)
+    with Image.open(tmp_path / "curves.png") as png:
+        assert png.format == "PNG" and png.width < png.height * 1.5  # the one panel, not two side by side
+    import matplotlib.pyplot as plt
+
+    plt.close("all")

@@ -406,7 +406,8 @@ def test_a_new_groups_config_takes_the_library_defaults_for_what_is_left_out(tmp
     from snare_features.sources import DEFAULT_VIEWS
 
     cfg = extract_config(screenshots=tmp_path, store=str(tmp_path / "s.zarr"), workers=0)
-    assert cfg.encoder == EncoderSpec() and cfg.views == DEFAULT_VIEWS and cfg.dtype == ExtractConfig().dtype
+    assert cfg.encoder == EncoderSpec(precision="auto")
+    assert cfg.views == DEFAULT_VIEWS and cfg.dtype == ExtractConfig().dtype
     assert cfg.source.layout == "screenshots" and cfg.workers == 0
     mine = extract_config(views_dir=tmp_path, views="0,2", model="m.json", pretrained="none", precision="bf16",
                           dtype="float32", device="cpu")
