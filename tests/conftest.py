@@ -7,8 +7,10 @@ import hashlib
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +52,41 @@ def make_screenshots(root: Path, object_ids: Iterable[str], size: int = 32, view
             ImageDraw.Draw(img).ellipse([x, size // 4, x + size // 2, size - 2], fill=colour)
             img.save(folder / f"{object_id}-{k}.png")
     return root
+
+
+# -- image files written byte by byte (Pillow cannot save 16-bit RGB, RGBA or LA PNGs) ---------------------------
+# PNG colour types (IHDR): channels per pixel.
+GREY, RGB, GREY_ALPHA, RGBA = 0, 2, 4, 6
+CHANNELS = {GREY: 1, RGB: 3, GREY_ALPHA: 2, RGBA: 4}
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def _png(width: int, height: int, depth: int, colour_type: int, rows: object) -> bytes:
+    """A PNG from an iterable of raw rows (filter type 0), compressed as a stream: a huge image of one colour
+    costs no memory to write. Written by hand because Pillow cannot save 16-bit RGB, RGBA or LA PNGs."""
+    packer = zlib.compressobj(9)
+    idat = b"".join(packer.compress(b"\0" + row) for row in rows) + packer.flush()
+    header = struct.pack(">IIBBBBB", width, height, depth, colour_type, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", idat) + _chunk(b"IEND", b"")
+
+
+def write_png(path: Path, pixels: np.ndarray, colour_type: int) -> Path:
+    """Write `pixels` (H, W) or (H, W, C), uint8 or uint16, as a PNG of that bit depth, big-endian as PNG is."""
+    depth = 16 if pixels.dtype == np.uint16 else 8
+    assert pixels.dtype in (np.uint8, np.uint16) and (pixels.ndim == 2) == (CHANNELS[colour_type] == 1)
+    data = pixels.astype(">u2" if depth == 16 else np.uint8).reshape(pixels.shape[0], -1)
+    path.write_bytes(_png(pixels.shape[1], pixels.shape[0], depth, colour_type, (r.tobytes() for r in data)))
+    return path
+
+
+def write_flat_png(path: Path, width: int, height: int, colour_type: int, depth: int, pixel: bytes) -> Path:
+    """A width x height PNG of one colour (`pixel`: the raw bytes of one pixel), streamed row by row."""
+    row = pixel * width if depth >= 8 else pixel * ((width * depth + 7) // 8)
+    path.write_bytes(_png(width, height, depth, colour_type, (row for _ in range(height))))
+    return path
 
 
 @pytest.fixture(scope="module")

@@ -1,22 +1,36 @@
 """Decoding: the preprocess split into uint8 decoding + on-device normalisation gives the float path's values;
-spawned persistent workers give the thread's tensors, errors in order; anything not recognised falls back."""
+spawned persistent workers give the thread's tensors, errors in order; anything not recognised falls back; the
+pixel limit travels with the source, and a view the preprocess would resize past it is refused from its header."""
 
 from __future__ import annotations
 
+import json
 import os
+import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import open_clip
 import pytest
 import torch
-from conftest import make_screenshots, tiny_spec
+from conftest import GREY, RGB, RGBA, TINY_CONFIG, make_screenshots, tiny_spec, write_flat_png
 from PIL import Image
 from torchvision import transforms as T
 
+import snare_features.sources as sources
 from snare_features import decode
-from snare_features.decode import Decoder, Uint8Preprocess, decode_object, iter_decoded, split_preprocess
+from snare_features.decode import (
+    Decoder,
+    ObjectViews,
+    Uint8Preprocess,
+    decode_object,
+    iter_decoded,
+    split_preprocess,
+)
 from snare_features.encoders import EncoderSpec, load_encoder
+from snare_features.errors import BadInputError
 from snare_features.extract import ExtractConfig, run_extract
 from snare_features.sources import ViewSource, load_rgb
 from snare_features.store import FeatureStore
@@ -191,3 +205,90 @@ def test_store_through_uint8_workers_equals_the_float_path_bit_for_bit(tmp_path,
     good = [i for i in IDS if i != IDS[2]]
     assert stores["float"].bad() == stores["uint8"].bad() and list(stores["uint8"].bad()) == [IDS[2]]
     np.testing.assert_array_equal(stores["uint8"].read_images(good), stores["float"].read_images(good))
+
+
+# -- the pixel limit travels with the source; a preprocess's output size is checked from the header ----------
+def test_view_source_carries_the_limit_to_decoding(tmp_path):
+    """decode_object uses the source's limit; ObjectViews turns the refusal into the message --skip-bad logs."""
+    folder = tmp_path / "obj"
+    folder.mkdir()
+    write_flat_png(folder / "obj-6.png", 100, 100, RGBA, 8, bytes([9, 9, 9, 255]))
+    write_flat_png(folder / "obj-7.png", 300, 300, RGBA, 8, bytes([9, 9, 9, 255]))
+    assert ViewSource(tmp_path).max_pixels == sources.DEFAULT_MAX_PIXELS
+
+    def preprocess(img: Image.Image) -> torch.Tensor:
+        return torch.from_numpy(np.array(img.resize((8, 8))))
+
+    roomy = ViewSource(tmp_path, views=(6, 7), max_pixels=90_000)
+    assert tuple(decode_object(roomy, "obj", preprocess).shape) == (2, 8, 8, 3)
+    tight = pickle.loads(pickle.dumps(ViewSource(tmp_path, views=(6, 7), max_pixels=80_000)))  # as dask ships it
+    assert tight.max_pixels == 80_000
+    with pytest.raises(BadInputError, match=r"obj-7\.png: image is 300x300"):
+        decode_object(tight, "obj", preprocess)
+    position, views, error = ObjectViews(tight, ["obj"], preprocess)[0]
+    assert (position, views) == (0, None) and "obj-7.png" in error and "--max-pixels" in error
+    for bad in (0, -5, True, 1.5, "100"):
+        with pytest.raises(BadInputError, match="--max-pixels"):
+            ViewSource(tmp_path, max_pixels=bad)
+
+
+LONG_PROBE = (
+    "import json, resource, sys\n"
+    "resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))  # a regression is a MemoryError here, not a swap\n"
+    "from pathlib import Path\n"
+    "from snare_features.decode import iter_decoded\n"
+    "from snare_features.encoders import EncoderSpec, load_encoder\n"
+    "from snare_features.sources import ViewSource\n"
+    "encoder = load_encoder(EncoderSpec(model=sys.argv[2], pretrained='none', device='cpu'))\n"
+    "source = ViewSource(Path(sys.argv[1]), views=(6, 7))\n"
+    "out = {}\n"
+    "for workers in (0, 1):\n"
+    "    got = iter_decoded(source, ['good', 'long'], encoder.decode_transform, workers)\n"
+    "    out[workers] = [[i, None if v is None else list(v.shape), e] for i, v, e in got]\n"
+    "print(json.dumps(out))\n"
+)
+
+
+def test_view_that_the_preprocess_would_resize_past_the_limit_is_a_bad_view_in_thread_and_workers(tmp_path):
+    """A 1,000,000 x 1 PNG of a few KB passes the input limit (1 MP), but resizing it to the tiny encoder's short
+    edge (64) makes 64,000,000 x 64 (12 GB): refused from the header, as the error --skip-bad skips, by the
+    decoding thread and by a spawned decoding worker alike."""
+    for name in ("good", "long"):
+        (tmp_path / name).mkdir()
+        write_flat_png(tmp_path / name / f"{name}-6.png", 40, 30, RGB, 8, bytes([1, 2, 3]))
+    write_flat_png(tmp_path / "good" / "good-7.png", 40, 30, RGB, 8, bytes([1, 2, 3]))
+    long = write_flat_png(tmp_path / "long" / "long-7.png", 1_000_000, 1, RGB, 8, bytes([1, 2, 3]))
+    assert long.stat().st_size < 20_000
+    package_root = str(Path(sources.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([package_root, os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", LONG_PROBE, str(tmp_path), str(TINY_CONFIG)], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.splitlines()[-1])
+    for workers in ("0", "1"):
+        (good, views, no_error), (bad, nothing, error) = result[workers]
+        assert (good, views, no_error) == (0, [2, 3, 64, 64], None), workers
+        assert (bad, nothing) == (1, None) and error.startswith(f"{long}: image is 1000000x1, ") and "\n" not in error
+        assert "resizes to 64000000x64 = 4,096,000,000 pixels" in error and "--max-pixels" in error, error
+
+
+def test_resized_size_is_checked_for_vit_b_32_and_whole_preprocesses_too(tmp_path):
+    """ViT-B-32's preprocess (short edge 224), split or used whole: the same refusal, read from the header; a
+    preprocess that fits the long edge (open_clip's resize_mode 'longest') makes nothing larger, so it passes."""
+    import open_clip
+
+    from snare_features.decode import preprocess_sizes, split_preprocess
+
+    long = write_flat_png(tmp_path / "long.png", 1_000_000, 1, GREY, 8, b"\x07")
+    vit = open_clip.image_transform(224, is_train=False)
+    for preprocess in (vit, split_preprocess(vit)):
+        sizes = preprocess_sizes(preprocess)
+        assert sizes is not None and sizes(1_000_000, 1) == (224_000_000, 224) and sizes(300, 200) == (336, 224)
+        with pytest.raises(BadInputError, match=r"long\.png: image is 1000000x1, which the encoder's preprocess "
+                                                r"resizes to 224000000x224 = 50,176,000,000 pixels"):
+            load_rgb(long, sources.DEFAULT_MAX_PIXELS, sizes)
+    longest = open_clip.transform.image_transform_v2(open_clip.transform.PreprocessCfg(resize_mode="longest"),
+                                                      is_train=False)
+    assert load_rgb(long, sources.DEFAULT_MAX_PIXELS, preprocess_sizes(longest)).size == (1_000_000, 1)
+    assert preprocess_sizes(lambda img: img) is None  # a preprocess whose sizes are unknown: input limit only
