@@ -1,4 +1,5 @@
-"""Encoders: identity keys, token features equal to the full forward, real ViT-B-32 architecture."""
+"""Encoders: identity keys, token features equal to the full forward, real ViT-B-32 architecture, and the work
+per annotation text bounded (a 10 MB text encodes in seconds) without changing the tokens of texts that fit."""
 
 import os
 import subprocess
@@ -8,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, TINY_CONFIG, make_screenshots, tiny_spec
+from conftest import ROOT, SNARE, TINY_CONFIG, make_screenshots, snare_entries, tiny_spec
 
 from snare_features.encoders import EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
@@ -107,3 +108,98 @@ def test_real_vit_b_32_architecture():
         np.testing.assert_allclose(feats.pooled, enc.model.encode_text(enc.tokenizer([
             "the mug with the thinner handle"])).numpy(), atol=1e-4)
     assert feats.tokens.shape == (1, feats.lengths[0], 512)
+
+
+# -- the work per text is bounded (text_cap); texts that fit tokenise as before ---------------------------
+LONG_WORDS = ("the chair with the taller back and four thin legs, which is wooden; a mug whose handle is "
+              "thinner than the other's and a lamp of brass (with a pleated shade) standing on a round base "
+              "next to the sofa that has three cushions and curved arms").split()
+
+
+def uncapped(encoder, texts):
+    """What tokenize gave before the cap: the tokenizer on full texts, truncation by a full encode."""
+    return encoder.tokenizer(texts), sum(len(encoder.tokenizer.encode(t)) + 2 > encoder.context_length
+                                         for t in texts)
+
+
+def test_text_cap_keeps_the_tokens_of_real_annotations_and_long_texts(tiny):
+    from snare_features.text_cap import cap_text
+
+    annotations = [e["annotation"] for name in ("val.json", "test.json") for e in snare_entries(name)]
+    sixty = ", ".join(LONG_WORDS[i % len(LONG_WORDS)] for i in range(60))  # 60 words, ~115 tokens
+    essay = " ".join(LONG_WORDS[(i * 7) % len(LONG_WORDS)] for i in range(3000))  # ~17 k characters: cut
+    spaced = "a mug " + " " * 100_000 + "\n" * 50_000 + " with the thinner handle"  # fits: runs shortened
+    assert len(tiny.tokenizer.encode(sixty)) + 2 > tiny.context_length
+    assert cap_text(essay, tiny.text_char_cap)[1] and not cap_text(spaced, tiny.text_char_cap)[1]
+    assert all(cap_text(a, tiny.text_char_cap) == (a, False) for a in annotations)
+    for texts in (annotations, [sixty, essay, spaced, "a mug"]):
+        ids, truncated = tiny.tokenize(texts)
+        want_ids, want_truncated = uncapped(tiny, texts)
+        assert torch.equal(ids, want_ids)
+        assert truncated == want_truncated
+    assert SNARE.is_dir() and len(annotations) > 2000
+
+
+def test_text_cap_is_the_documented_bound(tiny):
+    """77 tokens of at most 24 characters (SimpleTokenizer's longest entries), 3 times over."""
+    from snare_features.text_cap import cap_text
+
+    assert tiny.text_char_cap == 77 * 24 * 3
+    text, cut = cap_text("ab " * 10_000, 100)
+    assert cut and text.replace(" ", "") == "ab" * 50
+
+
+CHILD_10MB = """
+import random, sys, time
+import torch
+import snare_features.encoders as encoders
+torch.set_num_threads(1)
+enc = encoders.load_encoder(encoders.EncoderSpec(model=sys.argv[1], pretrained="none", device="cpu"))
+enc.encode_texts(["warm up"])
+rng = random.Random(0)
+words = "the chair with a taller back and four thin legs mug lamp shade".split()
+mixed = " ".join(rng.choice(words) + "".join(rng.choices("abcdefghij", k=rng.randint(0, 6)))
+                 for _ in range(1_600_000))[:10_000_000]
+giant = "".join(rng.choices("abcdefghijklmnopqrstuvwxyz", k=10_000_000))  # one word: BPE is quadratic in it
+assert len(mixed) == len(giant) == 10_000_000
+
+def kib(field):
+    return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith(field))
+
+reference = enc.tokenizer([mixed[:200_000]])  # a prefix short enough to tokenise in full
+for name, text in (("mixed", mixed), ("giant", giant)):
+    open("/proc/self/clear_refs", "w").write("5")  # restart the peak-RSS count here
+    before = kib("VmRSS:")
+    start = time.perf_counter()
+    feats = enc.encode_texts([text])
+    seconds = time.perf_counter() - start
+    grown_mb = (kib("VmHWM:") - before) / 1024
+    n = int(feats.lengths[0])
+    cap = getattr(encoders, "cap_text", None)  # the tokens of the documented prefix
+    same = cap is not None and feats.token_ids[0, :n].tolist() == enc.tokenizer([
+        cap(text, enc.text_char_cap)[0]])[0, :n].tolist()
+    if name == "mixed":
+        same = same and feats.token_ids[0, :n].tolist() == reference[0, :n].tolist()
+    print(name, round(seconds, 2), round(grown_mb, 1), feats.n_truncated, n, same, flush=True)
+"""
+
+
+def test_10mb_texts_encode_in_seconds_with_little_memory():
+    """A 10 MB annotation took 15 s (a 10 MB word: hours, 40 k characters of it already 20 s); now the
+    work stops after text_char_cap characters. Measured in a child process: peak RSS via VmHWM."""
+    proc = subprocess.Popen([sys.executable, "-c", CHILD_10MB, str(TINY_CONFIG)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        out, err = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"10 MB texts not encoded in 90 s; got so far: {out!r}")
+    assert proc.returncode == 0, err[-3000:]
+    results = {line.split()[0]: line.split()[1:] for line in out.splitlines()}
+    assert set(results) == {"mixed", "giant"}, out
+    for name, (seconds, grown_mb, truncated, length, same) in results.items():
+        assert float(seconds) < 5, (name, seconds)
+        assert float(grown_mb) < 100, (name, grown_mb)
+        assert (truncated, length, same) == ("1", "77", "True"), name

@@ -1,5 +1,6 @@
-"""Encoders against hostile input: model-config JSON that would crash, hang or exhaust memory (cases 8, 11),
-and annotation texts of megabytes (case 9). Real open_clip models, tiny config, random init."""
+"""Model configs are checked before open_clip builds anything (snare_features/model_config.py): config JSON that
+would crash, hang or exhaust memory is one BadInputError naming the file and the key, and a config that builds
+more parameters than the limit is refused from the config alone. Real open_clip models, tiny config, random init."""
 
 import json
 import os
@@ -11,17 +12,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import ROOT, SNARE, TINY_CONFIG, snare_entries, tiny_spec
+from conftest import ROOT, TINY_CONFIG, tiny_spec
 
 from snare_features.encoders import EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 
 OPEN_CLIP_CONFIGS = Path(__import__("open_clip").__file__).parent / "model_configs"
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_encoder(tiny_spec())
 
 
 def write_config(tmp_path: Path, change=None, name: str = "user-clip") -> Path:
@@ -48,7 +44,7 @@ def set_in(section: str, key: str, value):
     return change
 
 
-# -- case 8: config values are checked before open_clip builds anything ----------------------------------
+# -- config values are checked before open_clip builds anything --------------------------------------------
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("section, key, value", [
     ("", "embed_dim", 0),  # extraction's chunk-size loop divided by this row size: it looped forever
@@ -60,7 +56,7 @@ def set_in(section: str, key: str, value):
     ("text_cfg", "layers", 2.5),
     ("text_cfg", "vocab_size", -1),
 ])
-def test_case8_sizes_must_be_positive_integers(tmp_path, section, key, value):
+def test_sizes_must_be_positive_integers(tmp_path, section, key, value):
     path = write_config(tmp_path, set_in(section, key, value))
     with pytest.raises(BadInputError) as err:
         load(path)
@@ -82,7 +78,7 @@ def test_case8_sizes_must_be_positive_integers(tmp_path, section, key, value):
     ("vision_cfg", {"mlp_ratio": float("nan")}, "vision_cfg.mlp_ratio must be a positive number, got nan"),
     ("text_cfg", {"pad_id": 60000}, "text_cfg.pad_id (60000) must be below text_cfg.vocab_size (49408)"),
 ])
-def test_case8_inconsistent_sizes_name_the_keys(tmp_path, section, values, message):
+def test_inconsistent_sizes_name_the_keys(tmp_path, section, values, message):
     """Sizes that open_clip accepts but torch fails on deep inside (or the first image fails on)."""
     path = write_config(tmp_path, lambda config: config[section].update(values))
     with pytest.raises(BadInputError, match="^" + re.escape(f"{path}: {message}")):
@@ -96,7 +92,7 @@ def test_case8_inconsistent_sizes_name_the_keys(tmp_path, section, values, messa
     (set_in("vision_cfg", "pool_type", "median"), "AssertionError: assert pool_type in"),
     (set_in("text_cfg", "vocab_size", 1000), "text_cfg.vocab_size (1000) is smaller than its tokenizer's"),
 ])
-def test_case8_what_open_clip_refuses_is_bad_input_naming_the_file(tmp_path, change, words):
+def test_what_open_clip_refuses_is_bad_input_naming_the_file(tmp_path, change, words):
     path = write_config(tmp_path, change)
     with pytest.raises(BadInputError) as err:
         load(path)
@@ -111,7 +107,7 @@ def test_case8_what_open_clip_refuses_is_bad_input_naming_the_file(tmp_path, cha
     (b'["embed_dim", "vision_cfg", "text_cfg"]', "an open_clip model config needs"),
     (b'{"embed_dim": 32, "vision_cfg": [64], "text_cfg": {}}', "vision_cfg must be an object, got [64]"),
 ])
-def test_case8_junk_config_files_are_one_error_naming_the_file(tmp_path, raw, words):
+def test_junk_config_files_are_one_error_naming_the_file(tmp_path, raw, words):
     path = tmp_path / "junk.json"
     path.write_bytes(raw)
     with pytest.raises(BadInputError) as err:
@@ -119,7 +115,7 @@ def test_case8_junk_config_files_are_one_error_naming_the_file(tmp_path, raw, wo
     assert str(err.value).startswith(f"{path}: ") and words in str(err.value)
 
 
-def test_case8_every_clip_config_open_clip_ships_passes_the_checks():
+def test_every_clip_config_open_clip_ships_passes_the_checks():
     """The checks know open_clip's fields: ViT, ResNet, timm and HF towers, CoCa and SigLIP configs."""
     from snare_features.model_config import check_model_config
 
@@ -166,9 +162,9 @@ def test_smallest_text_context_and_an_unprojected_text_of_embed_width_store_and_
     assert verify_store(FeatureStore(tmp_path / "s.zarr")) == []
 
 
-# -- case 11: a config that builds more than MAX_PARAMETERS is refused from the config alone -------------
+# -- a config that builds more than MAX_PARAMETERS is refused from the config alone ------------------------
 @pytest.mark.parametrize("name", ["tiny", "ViT-B-32", "RN50"])
-def test_case11_estimate_is_within_15_percent_of_the_built_model(name):
+def test_parameter_estimate_is_within_15_percent_of_the_built_model(name):
     import open_clip
 
     from snare_features.model_config import estimate_parameters
@@ -212,7 +208,7 @@ def refusal(path: Path) -> tuple[float, str]:
     return float(seconds), message.strip()
 
 
-def test_case11_billion_layers_is_refused_at_once(tmp_path):
+def test_a_billion_layers_are_refused_at_once(tmp_path):
     """1e9 layers grew to 9.4 GB before it was stopped; now refused in milliseconds, nothing allocated."""
     path = write_config(tmp_path, set_in("vision_cfg", "layers", 1_000_000_000), name="deep")
     seconds, message = refusal(path)
@@ -227,7 +223,7 @@ def test_case11_billion_layers_is_refused_at_once(tmp_path):
     ("text_cfg", {"context_length": 200_000}, "text_cfg.context_length"),  # its causal mask is context^2
     ("vision_cfg", {"image_size": 240_000}, "vision_cfg.image_size"),  # (image / patch)^2 positions
 ])
-def test_case11_each_size_counts_towards_the_limit(tmp_path, section, values, key):
+def test_each_size_counts_towards_the_parameter_limit(tmp_path, section, values, key):
     path = write_config(tmp_path, lambda config: config[section].update(values))
     start = time.perf_counter()
     with pytest.raises(BadInputError, match=rf"parameters \(limit 1e10\); check {key}$"):
@@ -235,103 +231,9 @@ def test_case11_each_size_counts_towards_the_limit(tmp_path, section, values, ke
     assert time.perf_counter() - start < 0.5
 
 
-def test_case11_deep_narrow_towers_are_refused(tmp_path):
+def test_deep_narrow_towers_are_refused(tmp_path):
     """10^6 blocks of width 8 are few parameters but take hours and gigabytes of Python objects to build."""
     path = write_config(tmp_path, lambda config: config["text_cfg"].update(layers=1_000_000, width=8, heads=1))
     seconds, message = refusal(path)
     assert seconds < 0.5 and message == f"{path}: text_cfg.layers builds 1000000 blocks (limit 1024)"
 
-
-# -- case 9: the work per text is bounded; texts that fit tokenise as before ----------------------------
-LONG_WORDS = ("the chair with the taller back and four thin legs, which is wooden; a mug whose handle is "
-              "thinner than the other's and a lamp of brass (with a pleated shade) standing on a round base "
-              "next to the sofa that has three cushions and curved arms").split()
-
-
-def uncapped(encoder, texts):
-    """What tokenize gave before the cap: the tokenizer on full texts, truncation by a full encode."""
-    return encoder.tokenizer(texts), sum(len(encoder.tokenizer.encode(t)) + 2 > encoder.context_length
-                                         for t in texts)
-
-
-def test_case9_cap_keeps_the_tokens_of_real_annotations_and_long_texts(tiny):
-    from snare_features.text_cap import cap_text
-
-    annotations = [e["annotation"] for name in ("val.json", "test.json") for e in snare_entries(name)]
-    sixty = ", ".join(LONG_WORDS[i % len(LONG_WORDS)] for i in range(60))  # 60 words, ~115 tokens
-    essay = " ".join(LONG_WORDS[(i * 7) % len(LONG_WORDS)] for i in range(3000))  # ~17 k characters: cut
-    spaced = "a mug " + " " * 100_000 + "\n" * 50_000 + " with the thinner handle"  # fits: runs shortened
-    assert len(tiny.tokenizer.encode(sixty)) + 2 > tiny.context_length
-    assert cap_text(essay, tiny.text_char_cap)[1] and not cap_text(spaced, tiny.text_char_cap)[1]
-    assert all(cap_text(a, tiny.text_char_cap) == (a, False) for a in annotations)
-    for texts in (annotations, [sixty, essay, spaced, "a mug"]):
-        ids, truncated = tiny.tokenize(texts)
-        want_ids, want_truncated = uncapped(tiny, texts)
-        assert torch.equal(ids, want_ids)
-        assert truncated == want_truncated
-    assert SNARE.is_dir() and len(annotations) > 2000
-
-
-def test_case9_cap_is_the_documented_bound(tiny):
-    """77 tokens of at most 24 characters (SimpleTokenizer's longest entries), 3 times over."""
-    from snare_features.text_cap import cap_text
-
-    assert tiny.text_char_cap == 77 * 24 * 3
-    text, cut = cap_text("ab " * 10_000, 100)
-    assert cut and text.replace(" ", "") == "ab" * 50
-
-
-CHILD_10MB = """
-import random, sys, time
-import torch
-import snare_features.encoders as encoders
-torch.set_num_threads(1)
-enc = encoders.load_encoder(encoders.EncoderSpec(model=sys.argv[1], pretrained="none", device="cpu"))
-enc.encode_texts(["warm up"])
-rng = random.Random(0)
-words = "the chair with a taller back and four thin legs mug lamp shade".split()
-mixed = " ".join(rng.choice(words) + "".join(rng.choices("abcdefghij", k=rng.randint(0, 6)))
-                 for _ in range(1_600_000))[:10_000_000]
-giant = "".join(rng.choices("abcdefghijklmnopqrstuvwxyz", k=10_000_000))  # one word: BPE is quadratic in it
-assert len(mixed) == len(giant) == 10_000_000
-
-def kib(field):
-    return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith(field))
-
-reference = enc.tokenizer([mixed[:200_000]])  # a prefix short enough to tokenise in full
-for name, text in (("mixed", mixed), ("giant", giant)):
-    open("/proc/self/clear_refs", "w").write("5")  # restart the peak-RSS count here
-    before = kib("VmRSS:")
-    start = time.perf_counter()
-    feats = enc.encode_texts([text])
-    seconds = time.perf_counter() - start
-    grown_mb = (kib("VmHWM:") - before) / 1024
-    n = int(feats.lengths[0])
-    cap = getattr(encoders, "cap_text", None)  # the tokens of the documented prefix
-    same = cap is not None and feats.token_ids[0, :n].tolist() == enc.tokenizer([
-        cap(text, enc.text_char_cap)[0]])[0, :n].tolist()
-    if name == "mixed":
-        same = same and feats.token_ids[0, :n].tolist() == reference[0, :n].tolist()
-    print(name, round(seconds, 2), round(grown_mb, 1), feats.n_truncated, n, same, flush=True)
-"""
-
-
-def test_case9_10mb_texts_encode_in_seconds_with_little_memory():
-    """A 10 MB annotation took 15 s (a 10 MB word: hours, 40 k characters of it already 20 s); now the
-    work stops after text_char_cap characters. Measured in a child process: peak RSS via VmHWM."""
-    proc = subprocess.Popen([sys.executable, "-c", CHILD_10MB, str(TINY_CONFIG)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env=child_env())
-    try:
-        out, err = proc.communicate(timeout=90)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f"10 MB texts not encoded in 90 s; got so far: {out!r}")
-    assert proc.returncode == 0, err[-3000:]
-    results = {line.split()[0]: line.split()[1:] for line in out.splitlines()}
-    assert set(results) == {"mixed", "giant"}, out
-    for name, (seconds, grown_mb, truncated, length, same) in results.items():
-        assert float(seconds) < 5, (name, seconds)
-        assert float(grown_mb) < 100, (name, grown_mb)
-        assert (truncated, length, same) == ("1", "77", "True"), name
