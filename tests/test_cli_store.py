@@ -1,11 +1,19 @@
-"""The store commands through the real CLI: extract --json, info --json, verify, export."""
+"""The store commands through the real CLI: extract --json, info --json, verify, export, and their exit codes."""
+
+from __future__ import annotations
 
 import json
+from pathlib import Path
 
-from conftest import TINY_CONFIG, make_screenshots
+import numpy as np
+import zarr
+from conftest import TINY_CONFIG, make_screenshots, one_line_error, snare_feat, tiny_spec
 from typer.testing import CliRunner
 
 from cli.app import expand_multi_values, get_app
+from snare_features.extract import ExtractConfig, run_extract
+from snare_features.sources import ViewSource
+from snare_features.store import FeatureStore
 
 runner = CliRunner()
 IDS = [f"{i:x}" * 32 for i in range(1, 6)]
@@ -13,6 +21,34 @@ IDS = [f"{i:x}" * 32 for i in range(1, 6)]
 
 def invoke(*args: str):
     return runner.invoke(get_app(), expand_multi_values(list(args)))
+
+
+def extracted_store(tmp_path: Path) -> str:
+    """A finished store of the five objects, extracted with the tiny model."""
+    shots = make_screenshots(tmp_path / "shots", IDS)
+    ann = tmp_path / "ann.json"
+    ann.write_text(json.dumps([{"annotation": f"the thing number {i}", "objects": IDS[i:i + 2], "ans": 0,
+                                "visual": True} for i in range(len(IDS) - 1)]))
+    cfg = ExtractConfig(source=ViewSource(shots), annotations=[ann], encoder=tiny_spec(),
+                        store=str(tmp_path / "s.zarr"), workers=0, progress=False, dtype="float32")
+    run_extract(cfg)
+    return cfg.store
+
+
+def test_verify_finding_nan_rows_or_no_store_exits_1(tmp_path: Path) -> None:
+    store = extracted_store(tmp_path)
+    image = zarr.open_array(f"{store}/{FeatureStore(store).keys()[0]}/image", mode="r+")
+    image[2, 3] = np.nan
+    result = snare_feat("verify", "--store", store)
+    assert result.returncode == 1 and "NaN/inf" in result.stdout, result.stdout + result.stderr
+    assert snare_feat("verify", "--store", tmp_path / "missing.zarr").returncode == 1
+
+
+def test_usage_and_input_errors_of_extract_and_info_exit_non_zero(tmp_path: Path) -> None:
+    assert snare_feat("extract", "--bogus").returncode == 2
+    assert snare_feat("extract", "--precision", "fp8").returncode == 2
+    one_line_error(snare_feat("extract", "--store", tmp_path / "s.zarr"), "nothing to encode")
+    assert snare_feat("info", "--store", tmp_path / "none.zarr").returncode == 1
 
 
 def test_extract_info_verify_export(tmp_path):

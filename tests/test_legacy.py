@@ -1,5 +1,5 @@
 """SNARE-release import and HDF5 export, on real files: gzip JSON in SNARE's key format and a store
-written by `run_extract` with the tiny model."""
+written by `run_extract` with the tiny model; export refuses a group being written and marks an incomplete one."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import one_line_error, snare_feat
 from PIL import Image, ImageDraw
 
 from snare_features.encoders import EncoderSpec
@@ -291,3 +292,38 @@ def test_interrupted_export_leaves_no_file(extracted: str, tmp_path: Path) -> No
         export_h5(url, key, out)
     assert out.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def export_config(tmp_path: Path) -> ExtractConfig:
+    """24 objects in object units of 4 (one unit to take away), their annotations in text units of 16."""
+    ids = object_ids(24, seed=5)
+    make_screenshots(tmp_path / "shots", ids)
+    entries = [{"visual": i % 2 == 0, "annotation": f"the thing number {i}", "objects": [ids[i], ids[i + 1]],
+                "ans": i % 2} for i in range(len(ids) - 1)]
+    (tmp_path / "ann.json").write_text(json.dumps(entries))
+    return ExtractConfig(source=ViewSource(tmp_path / "shots"), annotations=[tmp_path / "ann.json"], encoder=TINY,
+                         store=str(tmp_path / "s.zarr"), workers=0, unit_rows={"object": 4, "text": 16},
+                         progress=False, dtype="float32")
+
+
+def test_export_of_a_group_being_written_or_incomplete_is_refused_or_marked(tmp_path: Path) -> None:
+    cfg = export_config(tmp_path)
+    run_extract(cfg)
+    store = FeatureStore(cfg.store, writable=True)
+    key = store.keys()[0]
+    out = tmp_path / "f.h5"
+    with store.lock(key):  # a live writer (this process) holds the group, as extract does while it writes
+        one_line_error(snare_feat("export", "--store", cfg.store, "--out", out), "being written by pid")
+    assert not out.exists()
+    next(Path(cfg.store).glob("_units/*/object/0000003.json")).unlink()  # an interrupted run's unit
+    one_line_error(snare_feat("export", "--store", cfg.store, "--out", out), "incomplete", "--partial")
+    assert not out.exists()
+    result = snare_feat("export", "--store", cfg.store, "--out", out, "--partial")
+    assert result.returncode == 0, result.stderr
+    with h5py.File(out) as h5:
+        assert h5.attrs["complete"] == False  # noqa: E712 (numpy bool)
+        assert len(h5["object_id"]) == 20
+    run_extract(cfg)
+    assert snare_feat("export", "--store", cfg.store, "--out", out).returncode == 0
+    with h5py.File(out) as h5:
+        assert h5.attrs["complete"] == True and len(h5["object_id"]) == 24  # noqa: E712

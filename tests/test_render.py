@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from conftest import snare_feat
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -172,6 +173,15 @@ def test_render_cli(tmp_path: Path) -> None:
     assert result.exit_code == 0 and "skipped 1" in result.output
     result = CliRunner().invoke(app, [*one, "--backend", "vulkan"])
     assert result.exit_code == 2 and "osmesa" in result.output
+
+
+def test_render_with_failed_meshes_exits_1(tmp_path: Path) -> None:
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    (meshes / "broken.obj").write_text("v 0 0 0\nf 1 2 3 garbage\n")
+    (meshes / "junk.ply").write_bytes(b"ply\nformat nonsense\n")
+    result = snare_feat("render", meshes, "--out", tmp_path / "shots", "--workers", "0", "--size", "16")
+    assert result.returncode == 1 and "failed 2" in result.stdout, result.stdout + result.stderr
 
 
 def test_unknown_backend_is_refused(tmp_path: Path) -> None:

@@ -13,7 +13,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CHANNELS, GREY, GREY_ALPHA, RGB, RGBA, SNARE, write_flat_png, write_png
+from conftest import (
+    CHANNELS,
+    GREY,
+    GREY_ALPHA,
+    RGB,
+    RGBA,
+    SNARE,
+    TINY_CONFIG,
+    make_screenshots,
+    one_line_error,
+    snare_feat,
+    write_flat_png,
+    write_png,
+)
 from PIL import Image
 
 import snare_features.sources as sources
@@ -93,6 +106,27 @@ def test_not_json_and_not_a_list(tmp_path):
         load_annotations(tmp_path / "a.json")
     with pytest.raises(BadInputError, match="b.json: expected a JSON list"):
         load_annotations(tmp_path / "b.json")
+
+
+@pytest.mark.parametrize("bad_id", ["../outside", "/abs/path", "a/b", "..", ".hidden", "a\\b"])
+def test_object_ids_that_leave_the_views_folder_are_refused(tmp_path: Path, bad_id: str) -> None:
+    make_screenshots(tmp_path / "outside", ["outside"])  # a real folder the id would reach
+    make_screenshots(tmp_path / "shots" / "x", ["y"])
+    ann = tmp_path / "ann.json"
+    ann.write_text(json.dumps([{"annotation": "the left one", "objects": [bad_id, "y"], "ans": 0, "visual": True}]))
+    with pytest.raises(BadInputError, match=r"entry 0: object id .*one folder name"):
+        load_annotations(ann)
+    with pytest.raises(BadInputError, match="one folder name"):
+        ViewSource(tmp_path / "shots" / "x").view_paths(bad_id)
+    result = snare_feat("extract", "--screenshots", tmp_path / "shots" / "x", "--annotations", ann,
+                        "--store", tmp_path / "s.zarr", "--model", TINY_CONFIG, "--pretrained", "none",
+                        "--workers", "0")
+    one_line_error(result, str(ann), "entry 0", "letters, digits")
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_shapenet_ids_of_the_real_snare_files_pass_the_id_check() -> None:
+    assert len(load_annotations(SNARE / "val.json")) == 2310 and len(load_annotations(SNARE / "test.json")) == 8751
 
 
 def test_parse_views_keeps_order():

@@ -1,13 +1,17 @@
 """The store on its own, with no encoder: a group made from a GroupSpec, units planned and written by hand,
-readers that see finished rows only, forced re-encodes, and a module that imports neither torch nor encoders."""
+readers that see finished rows only, forced re-encodes, a module that imports neither torch nor encoders, and
+stores that are not ours (a file, junk metadata, an array) as one-line errors of every command."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
+from conftest import TINY_CONFIG, make_screenshots, one_line_error, snare_feat
 
 from snare_features.errors import MissingFeaturesError, StoreError
 from snare_features.store import FeatureStore, GroupSpec, TextFeatures, unit_rows_for, views_spec
@@ -140,6 +144,35 @@ def test_opening_errors_name_the_store(tmp_path) -> None:
         store.writer("one")
     with pytest.raises(StoreError, match="no feature store here"):
         FeatureStore(tmp_path / "none.zarr")
+
+
+IDS = [f"{i:02d}" + "cd" * 15 for i in range(3)]
+TINY = ["--model", str(TINY_CONFIG), "--pretrained", "none", "--workers", "0"]
+
+
+def test_bad_stores_are_one_line_errors_of_every_command(tmp_path: Path) -> None:
+    make_screenshots(tmp_path / "shots", IDS[:3])
+    args = ["extract", "--screenshots", tmp_path / "shots", *TINY]
+    a_file = tmp_path / "a-file"
+    a_file.write_text("hello")
+    one_line_error(snare_feat(*args, "--store", a_file), str(a_file), "is a file")
+    one_line_error(snare_feat("info", "--store", a_file), str(a_file))
+    junk = tmp_path / "junk.zarr"
+    junk.mkdir()
+    (junk / "zarr.json").write_text("{nonsense")
+    one_line_error(snare_feat(*args, "--store", junk), "zarr.json", "not valid Zarr metadata")
+    one_line_error(snare_feat("info", "--store", junk), "zarr.json")
+    (junk / "zarr.json").write_text("[" * 100_000 + "]" * 100_000)
+    one_line_error(snare_feat("verify", "--store", junk), "zarr.json")
+    array = tmp_path / "array.zarr"
+    zarr.create_array(str(array), shape=(3,), dtype="f4")
+    one_line_error(snare_feat(*args, "--store", array), "array where a feature-store group belongs")
+    one_line_error(snare_feat(*args, "--store", "foo://x"), "foo://x", "Protocol not known")
+    nested = tmp_path / "nested.json"
+    nested.write_text("[" * 100_000 + "]" * 100_000)
+    one_line_error(snare_feat(*args, "--annotations", nested, "--store", tmp_path / "s.zarr"), str(nested),
+                   "nested too deeply")
+    assert a_file.read_text() == "hello" and (junk / "zarr.json").exists()
 
 
 def test_the_store_needs_neither_torch_nor_the_encoders() -> None:
