@@ -181,37 +181,50 @@ def test_parameter_estimate_is_within_15_percent_of_the_built_model(name):
 
 
 REFUSE_IN_CHILD = """
-import resource, sys, time
+import json, resource, sys, time
 import open_clip
 from snare_features.encoders import EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 resource.setrlimit(resource.RLIMIT_DATA, (6 << 30, 6 << 30))  # old code fails here instead of eating the host
-start = time.perf_counter()
-try:
-    load_encoder(EncoderSpec(model=sys.argv[1], pretrained="none", device="cpu"))
-    print("LOADED")
-except BadInputError as err:
-    print("REFUSED", time.perf_counter() - start, err)
+for path in sys.argv[1:]:
+    start = time.perf_counter()
+    try:
+        load_encoder(EncoderSpec(model=path, pretrained="none", device="cpu"))
+        print(json.dumps([path, "LOADED"]), flush=True)
+    except BadInputError as err:
+        print(json.dumps([path, "REFUSED", time.perf_counter() - start, str(err)]), flush=True)
 """
 
 
-def refusal(path: Path) -> tuple[float, str]:
-    """Seconds and message of loading `path` in a child process with a 6 GB data limit, where old code's
-    growth cannot take this test's memory."""
+@pytest.fixture(scope="module")
+def refusals(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, list | None, str]]:
+    """Each huge config loaded in one child process with a 6 GB data limit, where old code's growth cannot take
+    this test's memory (one child for all: its start, importing torch and open_clip, is most of the time)."""
+    folder = tmp_path_factory.mktemp("huge-configs")
+    paths = {"deep": write_config(folder, set_in("vision_cfg", "layers", 1_000_000_000), name="deep"),
+             "narrow": write_config(folder, lambda config: config["text_cfg"].update(layers=1_000_000, width=8,
+                                                                                     heads=1), name="narrow")}
     try:
-        run = subprocess.run([sys.executable, "-c", REFUSE_IN_CHILD, str(path)], capture_output=True, text=True,
-                             timeout=60, cwd=ROOT, env=child_env())
-    except subprocess.TimeoutExpired:
-        pytest.fail("not refused within 60 s")
-    assert run.stdout.startswith("REFUSED"), run.stdout + run.stderr[-2000:]
-    _, seconds, message = run.stdout.split(" ", 2)
-    return float(seconds), message.strip()
+        run = subprocess.run([sys.executable, "-c", REFUSE_IN_CHILD, *map(str, paths.values())], capture_output=True,
+                             text=True, timeout=120, cwd=ROOT, env=child_env())
+        out, err = run.stdout, run.stderr
+    except subprocess.TimeoutExpired as timeout:
+        out, err = timeout.stdout or "", "not refused within 120 s"
+        out = out.decode() if isinstance(out, bytes) else out
+    outcomes = {line[0]: line[1:] for line in map(json.loads, out.splitlines())}
+    return {name: (path, outcomes.get(str(path)), out + err[-2000:]) for name, path in paths.items()}
 
 
-def test_a_billion_layers_are_refused_at_once(tmp_path):
+def refusal(refusals: dict, name: str) -> tuple[Path, float, str]:
+    """The config's path, and the seconds and message of its refusal in the child."""
+    path, outcome, output = refusals[name]
+    assert outcome is not None and outcome[0] == "REFUSED", output
+    return path, float(outcome[1]), outcome[2].strip()
+
+
+def test_a_billion_layers_are_refused_at_once(refusals):
     """1e9 layers grew to 9.4 GB before it was stopped; now refused in milliseconds, nothing allocated."""
-    path = write_config(tmp_path, set_in("vision_cfg", "layers", 1_000_000_000), name="deep")
-    seconds, message = refusal(path)
+    path, seconds, message = refusal(refusals, "deep")
     assert seconds < 0.5
     assert message == f"{path}: this config builds about 5.0e13 parameters (limit 1e10); check vision_cfg.layers"
 
@@ -231,9 +244,7 @@ def test_each_size_counts_towards_the_parameter_limit(tmp_path, section, values,
     assert time.perf_counter() - start < 0.5
 
 
-def test_deep_narrow_towers_are_refused(tmp_path):
+def test_deep_narrow_towers_are_refused(refusals):
     """10^6 blocks of width 8 are few parameters but take hours and gigabytes of Python objects to build."""
-    path = write_config(tmp_path, lambda config: config["text_cfg"].update(layers=1_000_000, width=8, heads=1))
-    seconds, message = refusal(path)
+    path, seconds, message = refusal(refusals, "narrow")
     assert seconds < 0.5 and message == f"{path}: text_cfg.layers builds 1000000 blocks (limit 1024)"
-
