@@ -139,6 +139,26 @@ def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> TinyStore:
                      shots, spec)
 
 
+@pytest.fixture(scope="session")
+def trained_run(tiny_store: TinyStore, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One finished MAGiC run of 2 epochs on the tiny store (seed 3, batch 32, 5 warm-up steps), trained once on
+    one torch thread for the whole session: tests read it or copy it before changing anything."""
+    import torch
+
+    from magic_model.config import TrainConfig
+    from magic_model.train import train
+
+    run = tmp_path_factory.mktemp("trained_run") / "run"
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), store=str(tiny_store.store_path),
+                          out=str(run), epochs=2, batch_size=32, warmup_steps=5, seed=3), progress=False)
+    finally:
+        torch.set_num_threads(before)
+    return run
+
+
 SNARE_FEAT = Path(sys.executable).with_name("snare-feat")  # the installed console script
 
 

@@ -1,4 +1,5 @@
-"""Training runs over a real tiny store: run files, determinism, exact resume after a kill, evaluation."""
+"""Training runs over a real tiny store: run files, determinism, exact resume after a kill, Ctrl-C, refused
+options and non-finite input or loss, sweeps, evaluation."""
 
 from __future__ import annotations
 
@@ -11,17 +12,20 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
-from conftest import one_line_error, snare_feat
+import zarr
+from conftest import SNARE_FEAT, interruptible, one_line_error, snare_feat
 
 from magic_model.config import TrainConfig
 from magic_model.evaluate import evaluate, predict
 from magic_model.plots import plot_comparison
 from magic_model.rundir import read_metrics
-from magic_model.sweep import resume_sweep, sweep
+from magic_model.sweep import compare, resume_sweep, sweep
 from magic_model.train import resume, train
-from snare_features.errors import BadInputError
+from snare_features.errors import BadInputError, MissingFeaturesError
 from snare_features.sources import load_annotations
+from snare_features.store import FeatureStore
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -222,6 +226,160 @@ def test_a_model_that_reads_tokens_is_refused_on_a_group_without_them(tmp_path: 
             train(TrainConfig(**common, out=str(tmp_path / "magic"), **options), progress=False)
     summary = train(TrainConfig(**common, out=str(tmp_path / "match"), model="match"), progress=False)
     assert summary["best"]["all"] is not None
+
+
+# -- interrupted, refused and failing runs: Ctrl-C, non-finite input and loss, options checked up front -------
+def test_ctrl_c_during_train_exits_130_and_says_how_to_resume(tiny_store, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [str(SNARE_FEAT), "train", "--train", str(tiny_store.train), "--val", str(tiny_store.val), "--store",
+         str(tiny_store.store_path), "--epochs", "200", "--batch-size", "32", "--no-progress", "--out", str(run)],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=interruptible)
+    deadline = time.time() + 120
+    while not read_metrics(run) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the command ended before the test could interrupt it"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.rstrip().splitlines()[-1] == (f"interrupted: finished epochs are kept in {run}; continue with "
+                                             f"`snare-feat train --resume {run}`")
+    assert 1 <= len(read_metrics(run)) < 200 and not (run / ".lock").exists()
+
+
+INTERRUPTED_IMPORT = """
+import signal, sys
+from cli.app import main
+
+fate = sys.argv.pop(1)
+
+def at_import(event, args, fired=[]):
+    if event == "import" and args[0] == "matplotlib" and not fired:
+        fired.append(True)
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt as interrupt:
+            if fate == "converted":
+                raise ImportError("initialization failed") from interrupt
+
+sys.addaudithook(at_import)
+main()
+"""
+
+
+@pytest.mark.parametrize("fate", ["swallowed", "converted"])
+def test_a_ctrl_c_that_a_library_swallows_or_converts_still_exits_130(tiny_store, tmp_path: Path,
+                                                                            fate: str) -> None:
+    run = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-c", INTERRUPTED_IMPORT, fate, "train", "--train", str(tiny_store.train), "--val",
+         str(tiny_store.val), "--store", str(tiny_store.store_path), "--epochs", "30", "--batch-size", "32",
+         "--no-progress", "--out", str(run)],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=interruptible)
+    assert result.returncode == 130, result.stderr[-2000:]
+    assert result.stderr.rstrip().splitlines()[-1] == (
+        f"interrupted: finished epochs are kept in {run}; continue with `snare-feat train --resume {run}`")
+    assert len(read_metrics(run)) == 1 and not (run / ".lock").exists()  # stopped right after epoch 1
+
+
+def copy_store(tiny_store, tmp_path: Path) -> Path:
+    out = tmp_path / "features.zarr"
+    shutil.copytree(tiny_store.store_path, out)
+    return out
+
+
+def test_nan_features_are_named_before_training(tiny_store, tmp_path: Path) -> None:
+    store = copy_store(tiny_store, tmp_path)
+    group = FeatureStore(store).group()
+    victim = group.object_ids()[5]
+    row = group.rows("object")[victim]
+    zarr.open_array(f"{store}/{group.key}/image", mode="r+")[row, 2] = np.nan
+    with pytest.raises(BadInputError, match=f"non-finite features.*'{victim}'"):
+        train(config(tiny_store, tmp_path / "run", store=str(store)), progress=False)
+    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", store,
+                        "--epochs", "1", "--out", tmp_path / "cli-run", "--no-progress")
+    one_line_error(result, "NaN/inf", victim)
+
+
+def test_a_non_finite_loss_stops_training_at_that_step(tiny_store, tmp_path: Path) -> None:
+    from snare_features.errors import TrainingError
+
+    with pytest.raises(TrainingError, match=r"training loss is (nan|inf) at step \d+ \(epoch 1"):
+        train(config(tiny_store, tmp_path / "run", lr=1e6, warmup_steps=0), progress=False)
+    assert read_metrics(tmp_path / "run") == []  # no NaN epoch was logged or checkpointed
+    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                        tiny_store.store_path, "--epochs", "2", "--lr", "1e6", "--warmup-steps", "0",
+                        "--out", tmp_path / "cli-run", "--no-progress")
+    one_line_error(result, "training loss is", "at step")
+
+
+def test_a_nan_lr_is_refused_before_a_run_folder_is_made(tiny_store, tmp_path: Path) -> None:
+    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                        tiny_store.store_path, "--lr", "nan", "--out", tmp_path / "nan-run")
+    one_line_error(result, "--lr nan")
+    assert not (tmp_path / "nan-run").exists()
+
+
+def test_zero_epochs_and_nonsense_sizes_are_refused_up_front(tiny_store, tmp_path: Path) -> None:
+    common = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path]
+    for option in (["--epochs", "0"], ["--batch-size", "0"], ["--batch-size", "-5"], ["--views", "0"]):
+        result = snare_feat(*common, *option, "--out", tmp_path / "run")
+        assert result.returncode == 2 and option[0] in result.stderr, result.stderr
+    with pytest.raises(BadInputError, match="at least 1 epoch"):
+        train(config(tiny_store, tmp_path / "run", epochs=0), progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_missing_rows_hint_gives_the_whole_extract_command(tiny_store, tmp_path: Path) -> None:
+    entries = json.loads(tiny_store.val.read_text())[:10]
+    entries[0]["objects"][0] = "f" * 32
+    val = tmp_path / "val.json"
+    val.write_text(json.dumps(entries))
+    with pytest.raises(MissingFeaturesError) as err:
+        train(config(tiny_store, tmp_path / "run", val=str(val)), progress=False)
+    message = str(err.value)
+    for option in ("--screenshots DIR", f"--annotations {val}", "--model ", "tiny-clip.json", "--pretrained none",
+                   "--views 6-13", "--dtype float16", "--precision fp32", f"--store {tiny_store.store_path}"):
+        assert option in message, message
+
+
+def test_resume_refuses_contradicting_options_and_applies_more_epochs(trained_run, tmp_path: Path) -> None:
+    run = copy_run(trained_run, tmp_path / "run")
+    before = (run / "metrics.jsonl").read_text()
+    one_line_error(snare_feat("train", "--resume", run, "--lr", "0.1", "--model", "match"),
+                   "keeps its options", "lr = 0.001 (given 0.1)", "model = 'magic' (given 'match')")
+    one_line_error(snare_feat("train", "--resume", run, "--out", tmp_path / "x"), "--out starts a new run")
+    assert (run / "metrics.jsonl").read_text() == before
+    result = snare_feat("train", "--resume", run, "--epochs", "4", "--lr", "0.001", "--no-progress", "--json")
+    assert result.returncode == 0, result.stderr
+    assert f"{run}: epochs 2 -> 4" in result.stderr
+    assert [m["epoch"] for m in read_metrics(run)] == [1, 2, 3, 4]
+    assert json.loads((run / "config.json").read_text())["config"]["epochs"] == 4
+    with pytest.raises(BadInputError, match="epochs are done already"):
+        resume(run, progress=False, changes={"epochs": 3})
+
+
+# -- sweeps --------------------------------------------------------------------------------------------------
+def test_sweep_and_compare_cope_with_a_split_without_blind_entries(tiny_store, tmp_path: Path) -> None:
+    val = [e for e in json.loads(tiny_store.val.read_text()) if e["visual"]]
+    visual_only = tmp_path / "visual.json"
+    visual_only.write_text(json.dumps(val))
+    cfg = config(tiny_store, tmp_path / "sweep", val=str(visual_only), epochs=1)
+    summary = sweep(cfg, [0, 1])
+    assert summary["mean"]["blind"] is None and summary["mean"]["visual"] is not None
+    result = compare(tmp_path / "sweep", tmp_path / "sweep")
+    assert result["welch"]["blind"]["mean_a"] is None
+    assert snare_feat("compare", tmp_path / "sweep", tmp_path / "sweep").returncode == 0
+
+
+def test_sweep_resume_applies_more_epochs_to_every_seed(tiny_store, tmp_path: Path) -> None:
+    sweep(config(tiny_store, tmp_path / "sweep", epochs=1), [0, 1])
+    result = snare_feat("train", "--resume", tmp_path / "sweep", "--epochs", "2", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    for seed in (0, 1):
+        assert [m["epoch"] for m in read_metrics(tmp_path / "sweep" / f"seed-{seed}")] == [1, 2]
 
 
 def test_same_seed_same_metrics(tiny_store, tmp_path: Path) -> None:
