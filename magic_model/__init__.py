@@ -12,7 +12,7 @@ in the file's order (`--data-order file`, their `shuffle: False`); with `--views
 pools 10 seeded view draws per entry (their dataset repeats the split 10 times); the best epoch is the one with
 the best validation accuracy on all entries, and its visual / blind accuracies are reported.
 
-Where this differs from the authors' code (REFERENCE.md section 3), on purpose:
+Where this differs from the authors' code (their `models/transformer.py: TransformerClassifier`), on purpose:
 - language masking is OR-ed into the padding mask (their code overwrote it, exposing pad tokens),
   and a sequence whose keys would all be hidden keeps its padding mask instead;
 - view masking 0.1 and language masking 0.2 are the paper's values (every config of their repository sets 0);

@@ -1,5 +1,7 @@
 """Each model's hyper-parameters, declared once, with their checks. Torch-free, so the command line can read
-the names and defaults without loading a model. The defaults are the authors' code (REFERENCE.md 3 and 4)."""
+the names and defaults without loading a model. The defaults are the authors' code: MAGiC's from rcorona/magic_snare
+(branch pointe) `vlg/snare-master/models/transformer.py` and `cfgs/peract/peract_pointe.yaml`, MATCH's from SNARE's
+(snaredataset/snare) `models/single_cls.py` and `cfgs/match/match.yaml`."""
 
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ class MagicConfig:
 
 @dataclass(frozen=True)
 class MatchConfig:
-    """MATCH hyper-parameters (REFERENCE.md section 4): `[img; lang] -> 512 -> 256 -> 1`."""
+    """MATCH hyper-parameters (SNARE's `models/single_cls.py`): `[img; lang] -> 512 -> 256 -> 1`."""
 
     image_dim: int = 512
     embed_dim: int = 512

@@ -1,4 +1,5 @@
-"""MAGiC: one transformer over all objects' views and the language tokens (REFERENCE.md section 3)."""
+"""MAGiC: one transformer over all objects' views and the language tokens (as rcorona/magic_snare, branch pointe,
+`vlg/snare-master/models/transformer.py: TransformerClassifier` builds it)."""
 
 from __future__ import annotations
 
