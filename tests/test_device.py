@@ -40,9 +40,21 @@ def test_defaults_and_refusals() -> None:
         TrainConfig(train="t", val="v", out="o", precision="fp8").resolved()
 
 
+def few_entries(tiny_store, folder: Path, **sizes: int) -> dict[str, str | int]:
+    """Options for a run on the first entries of the tiny store's splits (`train=16`: 16 entries), in batches of 8:
+    bf16 autocast on a CPU without native bf16 is emulated (a backward step of the tiny model at batch 32 took
+    ~1.7 s on a quiet 2-core EPYC), so runs that only need to train take few, small steps."""
+    options: dict[str, str | int] = {"batch_size": 8}
+    for split, n in sizes.items():
+        options[split] = str(folder / f"few-{split}.json")
+        Path(options[split]).write_text(json.dumps(json.loads(getattr(tiny_store, split).read_text())[:n]))
+    return options
+
+
 def test_bf16_trains_on_cpu_deterministically(tiny_store, tmp_path: Path) -> None:
+    few = few_entries(tiny_store, tmp_path, train=16, val=32)  # 2 epochs of 2 steps each
     for name in ("a", "b"):
-        summary = train(config(tiny_store, tmp_path / name, precision="bf16", device="cpu"), progress=False)
+        summary = train(config(tiny_store, tmp_path / name, precision="bf16", device="cpu", **few), progress=False)
         assert 0 <= summary["best"]["all"] <= 1
     assert (tmp_path / "a/metrics.jsonl").read_text() == (tmp_path / "b/metrics.jsonl").read_text()
     info = json.loads((tmp_path / "a/config.json").read_text())
@@ -52,16 +64,15 @@ def test_bf16_trains_on_cpu_deterministically(tiny_store, tmp_path: Path) -> Non
                                  "threads": str(torch.get_num_threads())}]
     state = torch.load(tmp_path / "a/last.pt", weights_only=True)
     assert all(t.device.type == "cpu" for t in state["model"].values()) and state["scaler"] is None
-    fp32 = train(config(tiny_store, tmp_path / "fp32", device="cpu"), progress=False)
+    fp32 = train(config(tiny_store, tmp_path / "fp32", device="cpu", **few), progress=False)
     assert read_metrics(tmp_path / "a") != read_metrics(tmp_path / "fp32")  # autocast really changed the sums
     assert abs(fp32["best"]["all"] - summary["best"]["all"]) < 0.2
 
 
 def test_fp16_scales_the_loss(tiny_store, tmp_path: Path) -> None:
     """fp16 autocast on the CPU is emulated (slow): one short epoch shows the scaler at work."""
-    few = tmp_path / "few.json"
-    few.write_text(json.dumps(json.loads(tiny_store.train.read_text())[:48]))
-    cfg = config(tiny_store, tmp_path / "fp16", train=str(few), precision="fp16", device="cpu", epochs=1)
+    few = few_entries(tiny_store, tmp_path, train=16, val=32)
+    cfg = config(tiny_store, tmp_path / "fp16", precision="fp16", device="cpu", epochs=1, **few)
     summary = train(cfg, progress=False)
     state = torch.load(tmp_path / "fp16/last.pt", weights_only=True)
     assert state["scaler"]["scale"] > 0 and 0 <= summary["best"]["all"] <= 1
@@ -70,7 +81,8 @@ def test_fp16_scales_the_loss(tiny_store, tmp_path: Path) -> None:
 
 def test_resume_may_move_device_but_keeps_its_precision(tiny_store, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    train(config(tiny_store, run, precision="bf16"), progress=False, stop_after=1)
+    few = few_entries(tiny_store, tmp_path, train=16)  # 2 steps an epoch; all of val (126) is evaluated
+    train(config(tiny_store, run, precision="bf16", **few), progress=False, stop_after=1)
     resume(run, progress=False, changes={"device": "cpu"})
     info = json.loads((run / "config.json").read_text())
     assert [s["from_epoch"] for s in info["sessions"]] == [0, 1] and info["config"]["device"] == "cpu"
