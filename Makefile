@@ -22,7 +22,7 @@ study: bootstrap
 
 test: bootstrap
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 bench: bootstrap
 	$(BIN)/python benchmarks/extract.py
