@@ -178,6 +178,7 @@ def score_run(run: Path, annotations: str | Path, kinds: list[str] | None, devic
         out[split] = fraction(int((correct & mask).sum()), int((labelled & mask).sum()))
     if kinds is not None:
         per_row = [kinds[i] for i in index.tolist()]
+        out["kind_counts"] = kind_counts(per_row, correct, labelled)
         out["kinds"] = {}
         for kind in sorted(set(kinds)):
             for split, mask in (("visual", dataset.visual[index]), ("blind", dataset.blind[index])):
@@ -210,12 +211,104 @@ def summarize_study(scores: dict[str, dict[str, list[dict[str, Any]]]], cfg: Stu
             if kinds:
                 cell["kinds"] = {k: seed_mean([r["kinds"][k] for r in runs if k in r.get("kinds", {})]) for k in kinds}
             rows[variant.name][split] = cell
+    correct_rows(rows)
     views = sorted({v.views for v in variants if v.views is not None})
     curve = {m: {str(k): rows[f"{m}-{k}v"]["val"]["all"] for k in views if f"{m}-{k}v" in rows}
              | {"all": rows[m]["val"]["all"]} for m in ("magic", "match") if m in rows}
     return {"variants": rows, "seeds": list(cfg.seeds), "views": views, "views_curve": curve, "n_views": n_views,
             "train": cfg.base.train, "val": cfg.base.val, "test": cfg.test, "store": cfg.base.store,
-            "encoder": cfg.base.encoder, "epochs": cfg.base.epochs}
+            "encoder": cfg.base.encoder, "epochs": cfg.base.epochs, "correction": CORRECTION,
+            "claims": claim_tests(scores)}
+
+
+CORRECTION = ("Benjamini-Hochberg (scipy.stats.false_discovery_control), over the rows' p-values of one split; "
+              "the claim tests are corrected among themselves the same way")
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims as a test: MAGiC against the row without the ingredient, on the kinds of
+    description where the ingredient should matter (None: every entry)."""
+
+    name: str
+    variant: str
+    kinds: tuple[str, ...] | None
+
+
+CLAIMS = (
+    Claim("view context on one-sided parts", "no-view-context", ("side",)),
+    Claim("object context on comparatives and count comparisons", "no-object-context", ("size", "count-compare")),
+    Claim("MAGiC vs MATCH, every entry", "match", None),
+)
+
+
+def kind_counts(per_row: list[str], correct: Any, labelled: Any) -> dict[str, list[int]]:
+    """Per kind, [correct, labelled] entries (every view draw counted): what a claim over several kinds pools."""
+    out: dict[str, list[int]] = {}
+    for kind, ok, known in zip(per_row, correct.tolist(), labelled.tolist(), strict=True):
+        if known:
+            cell = out.setdefault(kind, [0, 0])
+            cell[0] += int(ok)
+            cell[1] += 1
+    return out
+
+
+def adjust_p(pvalues: Sequence[float | None]) -> list[float | None]:
+    """Benjamini-Hochberg adjusted p-values (scipy) of the given ones; a None (no test) stays None and is not
+    counted among the tests."""
+    from scipy import stats
+
+    tested = [i for i, p in enumerate(pvalues) if p is not None]
+    out: list[float | None] = [None] * len(pvalues)
+    if tested:
+        adjusted = stats.false_discovery_control([float(pvalues[i]) for i in tested], method="bh")
+        for i, value in zip(tested, adjusted, strict=True):
+            out[i] = float(value)
+    return out
+
+
+def correct_rows(rows: dict[str, Any]) -> None:
+    """Add `p_adjusted` beside `p` to every row's "all" test against MAGiC, split by split (one family a split:
+    the table's rows)."""
+    for split in ("val", "test"):
+        tests = [row[split]["all"]["vs_magic"] for row in rows.values()
+                 if split in row and row[split]["all"]["vs_magic"] is not None]
+        for test, adjusted in zip(tests, adjust_p([t["p"] for t in tests]), strict=True):
+            test["p_adjusted"] = adjusted
+
+
+def claim_accuracy(run: dict[str, Any], kinds: tuple[str, ...] | None) -> float | None:
+    """One run's accuracy on the entries of `kinds` (pooled counts), or on all (None)."""
+    if kinds is None:
+        return run.get("all")
+    counts = run.get("kind_counts") or {}
+    got = [counts[k] for k in kinds if k in counts]
+    total = sum(c[1] for c in got)
+    return sum(c[0] for c in got) / total if total else None
+
+
+def claim_tests(scores: dict[str, dict[str, list[dict[str, Any]]]]) -> list[dict[str, Any]]:
+    """Each claim whose row ran: per split, MAGiC's and the row's per-seed accuracy on the claim's kinds, Welch's
+    test (difference MAGiC minus the row: positive is the paper's direction) and its BH-adjusted p among the
+    claims of that split."""
+    out = []
+    for claim in CLAIMS:
+        if claim.variant not in scores or REFERENCE not in scores:
+            continue
+        result: dict[str, Any] = {"claim": claim.name, "variant": claim.variant,
+                                  "kinds": list(claim.kinds) if claim.kinds else None}
+        for split in scores[REFERENCE]:
+            magic = [a for a in (claim_accuracy(r, claim.kinds) for r in scores[REFERENCE][split]) if a is not None]
+            other = [a for a in (claim_accuracy(r, claim.kinds) for r in scores[claim.variant].get(split, []))
+                     if a is not None]
+            result[split] = {"magic": magic, "variant": other, "magic_mean": seed_mean(magic),
+                             "variant_mean": seed_mean(other), "test": welch(magic, other)}
+        out.append(result)
+    for split in ("val", "test"):
+        tests = [c[split]["test"] for c in out if split in c and c[split]["test"] is not None]
+        for test, adjusted in zip(tests, adjust_p([t["p"] for t in tests]), strict=True):
+            test["p_adjusted"] = adjusted
+    return out
 
 
 def welch(values: list[float], reference: list[float]) -> dict[str, Any] | None:
@@ -263,12 +356,12 @@ def format_study(result: dict[str, Any]) -> str:
     p). Val also chose each run's best epoch, so test is the split without selection bias."""
     splits = [s for s in ("val", "test") if s in result["variants"][REFERENCE]]
     head = f"{'variant':<18}" + "".join(f" | {s + ' visual':>13} {s + ' blind':>13} {s + ' all':>13}"
-                                        for s in splits) + "".join(f" | vs MAGiC, {s} all: diff [95% CI], p"
+                                        for s in splits) + "".join(f" | vs MAGiC, {s} all: diff [95% CI], p (BH)"
                                                                    for s in splits)
     lines = [head, "-" * len(head)]
     for name, row in result["variants"].items():
         cells = "".join(" | " + " ".join(_pm(row[s][p]) for p in SPLITS) for s in splits)
-        versus = "".join(f" | {_versus(row[s]['all']['vs_magic']):<35}" for s in splits)
+        versus = "".join(f" | {_versus(row[s]['all']['vs_magic']):<48}" for s in splits)
         lines.append(f"{name:<18}{cells}{versus}".rstrip())
     for split in splits:
         gaps = [row[split]["all"]["vs_magic"].get("detectable") for row in result["variants"].values()
@@ -277,6 +370,9 @@ def format_study(result: dict[str, Any]) -> str:
         if gaps:
             lines.append(f"{split}: with these seeds a true gap to MAGiC is found (p < 0.05, 80 % power) only from "
                          f"{100 * min(gaps):.1f} to {100 * max(gaps):.1f} points on, depending on the row's spread")
+    if any(row[s]["all"]["vs_magic"] for row in result["variants"].values() for s in splits):
+        lines.append(f"p: Welch's test, raw; (BH): adjusted, {result.get('correction', CORRECTION)}")
+    lines += format_claims(result.get("claims") or [], splits)
     kinds = sorted({k for row in result["variants"].values() for s in splits for k in row[s].get("kinds", {})})
     if kinds:
         split = splits[-1]
@@ -372,12 +468,33 @@ def _pm(cell: dict[str, Any]) -> str:
     return "            -" if cell["mean"] is None else f"{100 * cell['mean']:6.1f} +-{100 * cell['std']:4.1f}"
 
 
+def format_claims(claims: list[dict[str, Any]], splits: list[str]) -> list[str]:
+    """The claim tests: per split, MAGiC's and the row's mean on the claim's entries, the difference (MAGiC minus
+    the row), its 95 % CI, raw p and BH-adjusted p among the claims."""
+    if not claims:
+        return []
+    lines = ["", "claims (MAGiC minus the row on the entries the claim is about; Welch, p raw and BH-adjusted):"]
+    for claim in claims:
+        kinds = "every entry" if not claim["kinds"] else "kinds " + " + ".join(claim["kinds"])
+        cells = []
+        for split in splits:
+            cell = claim.get(split)
+            if cell is None:
+                continue
+            cells.append(f"{split}: {_pct(cell['magic_mean'])} vs {_pct(cell['variant_mean'])}, "
+                         f"{_versus(cell['test']) or 'not tested (fewer than 2 seeds)'}")
+        lines.append(f"  {claim['claim']} (vs {claim['variant']}, {kinds}): " + "; ".join(cells))
+    return lines
+
+
 def _versus(w: dict[str, Any] | None) -> str:
     if w is None:
         return ""
     if w["p"] is None:
         return f"{100 * w['diff']:+.1f}, p = -"
-    return f"{100 * w['diff']:+.1f} [{100 * w['ci95'][0]:+.1f}, {100 * w['ci95'][1]:+.1f}], p = {w['p']:.3g}"
+    adjusted = w.get("p_adjusted")
+    return (f"{100 * w['diff']:+.1f} [{100 * w['ci95'][0]:+.1f}, {100 * w['ci95'][1]:+.1f}], p = {w['p']:.3g}"
+            + (f" ({adjusted:.3g})" if adjusted is not None else ""))
 
 
 def _pct(value: float | None) -> str:

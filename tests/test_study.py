@@ -137,3 +137,72 @@ def test_a_study_into_a_folder_that_is_not_ours_is_refused(tiny_store, tmp_path:
         f"error: {theirs}: not empty and not made by snare-feat (no .snare-feat.json in it), so a study is not "
         "written there (nothing in it is replaced or removed); give a new or empty folder"]
     assert [p.name for p in theirs.iterdir()] == ["notes.txt"]
+
+
+def test_adjusted_p_values_are_benjamini_hochberg_as_scipy_computes_them() -> None:
+    """Hand-worked BH on four p-values (m = 4: p * m / rank, then the running minimum from the largest), with a
+    missing test left out of the family; and scipy's own function on random ones."""
+    import numpy as np
+
+    from magic_model.study import adjust_p
+
+    got = adjust_p([0.01, 0.04, None, 0.03, 0.2])
+    assert got[2] is None
+    assert got[0] == pytest.approx(0.04) and got[1] == pytest.approx(0.04 * 4 / 3)
+    assert got[3] == pytest.approx(0.04 * 4 / 3) and got[4] == pytest.approx(0.2)
+    p = np.random.default_rng(1).uniform(0, 0.2, size=9)
+    assert adjust_p(list(p)) == pytest.approx(list(stats.false_discovery_control(p, method="bh")))
+    assert adjust_p([None, None]) == [None, None] and adjust_p([]) == []
+
+
+def made_up_scores() -> dict:
+    """Per-seed scores as `score_run` returns them, for four rows and three seeds (no training)."""
+    accuracy = {"magic": (0.80, 0.82, 0.81), "no-view-context": (0.78, 0.77, 0.80),
+                "no-object-context": (0.70, 0.75, 0.72), "match": (0.81, 0.79, 0.83)}
+    side = {"magic": (30, 32, 35), "no-view-context": (20, 25, 22), "no-object-context": (30, 31, 29),
+            "match": (26, 24, 28)}  # correct of 40 one-sided-part entries
+    scores: dict = {}
+    for name, values in accuracy.items():
+        for split, shift in (("val", 0.0), ("test", -0.01)):
+            scores.setdefault(name, {})[split] = [
+                {"seed": seed, "visual": a + shift + 0.02, "blind": a + shift - 0.02, "all": a + shift,
+                 "kinds": {"side/visual": side[name][seed] / 40},
+                 "kind_counts": {"side": [side[name][seed], 40], "size": [int(60 * (a + shift)), 60],
+                                 "count-compare": [10 + seed, 20]}}
+                for seed, a in enumerate(values)]
+    return scores
+
+
+def test_study_summary_corrects_the_rows_p_values_and_tests_each_claim_on_its_kinds(tmp_path: Path) -> None:
+    from magic_model.study import CORRECTION, summarize_study
+
+    base = TrainConfig(train="train.json", val="val.json", out=str(tmp_path / "study"), store="s.zarr")
+    variants = [v for v in study_variants(()) if v.name in ("magic", "no-view-context", "no-object-context",
+                                                            "match")]
+    scores = made_up_scores()
+    result = summarize_study(scores, StudyConfig(base, (0, 1, 2), views=()), variants, 8)
+    for split in ("val", "test"):
+        tests = [result["variants"][n][split]["all"]["vs_magic"] for n in ("no-object-context", "no-view-context",
+                                                                             "match")]
+        raw = [stats.ttest_ind([s["all"] for s in scores[n][split]], [s["all"] for s in scores["magic"][split]],
+                               equal_var=False).pvalue for n in ("no-object-context", "no-view-context", "match")]
+        assert [t["p"] for t in tests] == pytest.approx(raw)  # the raw p kept beside the adjusted one
+        assert [t["p_adjusted"] for t in tests] == pytest.approx(list(stats.false_discovery_control(raw)))
+        assert result["variants"]["magic"][split]["all"]["vs_magic"] is None
+    assert result["correction"] == CORRECTION and "Benjamini-Hochberg" in CORRECTION
+    claims = {c["variant"]: c for c in result["claims"]}
+    assert set(claims) == {"no-view-context", "no-object-context", "match"}
+    view = claims["no-view-context"]["test"]  # MAGiC vs no view context on the one-sided part only
+    assert view["magic"] == pytest.approx([30 / 40, 32 / 40, 35 / 40])
+    expected = stats.ttest_ind([30 / 40, 32 / 40, 35 / 40], [20 / 40, 25 / 40, 22 / 40], equal_var=False)
+    assert view["test"]["p"] == pytest.approx(expected.pvalue) and view["test"]["diff"] > 0
+    objects = claims["no-object-context"]["val"]["magic"]  # comparatives and count comparisons pooled
+    assert objects[0] == pytest.approx((int(60 * 0.80) + 10) / 80)
+    claim_p = [claims[n]["test"]["test"]["p"] for n in ("no-view-context", "no-object-context", "match")]
+    assert [claims[n]["test"]["test"]["p_adjusted"] for n in ("no-view-context", "no-object-context", "match")] == \
+        pytest.approx(list(stats.false_discovery_control(claim_p)))
+    table = format_study(result)
+    assert "p (BH)" in table and "Benjamini-Hochberg" in table
+    assert "view context on one-sided parts (vs no-view-context, kinds side)" in table
+    line = next(x for x in table.splitlines() if x.startswith("no-view-context"))
+    assert f"p = {tests[1]['p']:.3g} ({tests[1]['p_adjusted']:.3g})" in line

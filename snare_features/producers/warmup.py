@@ -1,25 +1,42 @@
-"""Contrastive warm-up of a small open_clip model on rendered views and their descriptions.
+"""Warm-up of a small open_clip model on rendered views, their descriptions and what the generator knows of them.
 
-Only for settings with no real CLIP weights (the offline demo): random-init encoders give features
-that carry little of what the descriptions talk about. This trains the model with open_clip's own
-ClipLoss on (view of the described object, description) pairs from the given sources (a benchmark's
-TRAINING split, and/or a separate pretraining corpus of other objects, like CLIP's web data), and saves
-a state_dict that `--pretrained PATH` loads like any checkpoint. It is clearly not CLIP: label results
-accordingly."""
+Only for settings with no real CLIP weights (the offline demo): random-init encoders give features that carry
+little of what the descriptions talk about, and contrastive training alone on a few thousand descriptions teaches
+colour and proportions but not parts, counts or the one-sided part. So, besides open_clip's own ClipLoss on
+(view of the described object, description) pairs and a within-pair loss against the description's same-family
+distractor seen from the same view, the warm-up can use the synthetic benchmark's ground truth (``objects.json``):
+
+- a description of the one-sided part is paired with a view that shows the part (``SIDE_SHOWN_IN``), not a random
+  view, so the contrastive pair holds what the words say;
+- per-view auxiliary heads on the image embedding (category, colour, part present, exact count, and the one-sided
+  part visible in this view) teach the image tower what is visible. The heads exist during the warm-up only: the
+  saved state_dict is the open_clip model's alone, so ``--pretrained PATH`` loads it like any checkpoint (and real
+  CLIP weights replace it the same way).
+
+The result is a stand-in, clearly not CLIP: ``warmup_record`` says how it was trained, for the encoder's record.
+"""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
-from snare_features.fileio import atomic_write
+from snare_features.errors import BadInputError
+from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
+from snare_features.producers.synth.shapes import SIDE_SHOWN_IN
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
+
+HEADS = ("category", "colour", "part", "count", "side_visible")  # per-view auxiliary targets (warm-up only)
+IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
+KINDS_FILE = "kinds.json"  # beside a synthetic benchmark's folds: each entry's kind, split by split
 
 
 @dataclass(frozen=True)
@@ -35,6 +52,30 @@ class WarmupConfig:
     pair_weight: float = 1.0  # weight of the within-pair loss: the description against its own distractor
     seed: int = 0
     views: tuple[int, ...] = DEFAULT_VIEWS
+    truth: tuple[Path, ...] = ()  # objects.json files of synthetic benchmarks: the auxiliary heads' targets
+    aux_weight: float = 1.0  # weight of the mean of the auxiliary heads' losses (0: none)
+    show_described: bool = True  # a one-sided-part description gets a view that shows the part (needs kinds.json)
+
+
+def objectives(cfg: WarmupConfig) -> list[str]:
+    """The losses this configuration trains with, in words (for the encoder's record)."""
+    out = ["open_clip ClipLoss on (a view of the described object, its description)"]
+    if cfg.pair_weight:
+        out.append(f"x{cfg.pair_weight}: the description against its same-family distractor seen from the same view")
+    if cfg.show_described:
+        out.append(f"one-sided-part descriptions paired with a view that shows the part (views {list(SIDE_SHOWN_IN)})")
+    if cfg.truth and cfg.aux_weight:
+        out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
+                   f"({', '.join(HEADS)}), dropped before the weights are saved")
+    return out
+
+
+def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
+    """How the stand-in encoder was trained: what the demo writes beside its checkpoint and reports."""
+    return {"stand_in": True, "note": "a small open_clip model trained from random init here; not CLIP",
+            "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr, "seed": cfg.seed,
+            "objectives": objectives(cfg), "augment": cfg.augment,
+            "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
 def augment_views(images: torch.Tensor, rng: np.random.Generator, pad: int = 4) -> torch.Tensor:
@@ -48,21 +89,75 @@ def augment_views(images: torch.Tensor, rng: np.random.Generator, pad: int = 4) 
     return out
 
 
+def entry_kinds(annotations: Path, n_entries: int) -> list[str] | None:
+    """Each entry's kind from the kinds.json beside a synthetic split (``test_labelled`` is ``test``), or None."""
+    path = Path(annotations).with_name(KINDS_FILE)
+    if not path.is_file():
+        return None
+    table = read_json(path, "kinds file")
+    kinds = table.get(Path(annotations).stem.removesuffix("_labelled")) if isinstance(table, dict) else None
+    if not isinstance(kinds, list) or len(kinds) != n_entries or not all(isinstance(k, str) for k in kinds):
+        return None
+    return kinds
+
+
+def load_truth(files: tuple[Path, ...]) -> dict[str, dict[str, Any]]:
+    """Object id -> its attribute record, from synthetic benchmarks' objects.json (checked: read from disk)."""
+    truth: dict[str, dict[str, Any]] = {}
+    for file in files:
+        table = read_json(file, "objects file")
+        if not isinstance(table, dict):
+            raise BadInputError(f"{file}: not a JSON object of object records")
+        for object_id, rec in table.items():
+            ok = isinstance(rec, dict) and isinstance(rec.get("category"), str) and isinstance(rec.get("colour"), str) \
+                and isinstance(rec.get("part"), bool) and isinstance(rec.get("side"), bool) \
+                and isinstance(rec.get("count"), int) and not isinstance(rec.get("count"), bool)
+            if not ok:
+                raise BadInputError(f"{file}: object {object_id!r} lacks category, colour, part, count or side")
+            truth[object_id] = rec
+    return truth
+
+
+def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]],
+                 views: tuple[int, ...]) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
+    """Per object and view, the class of every head (IGNORE where there is no ground truth), and class counts.
+    The one-sided part's visibility is 1 where the view shows it, 0 where the object has none, and unknown (IGNORE)
+    where the object has it but the view does not face it: that view is not taught to hide it, only measured."""
+    records = [truth.get(o) for _, o in objects]
+    known = [r for r in records if r is not None]
+    classes = {h: sorted({r[h] for r in known}, key=str) for h in ("category", "colour", "count")}
+    targets = {h: torch.full((len(objects), len(views)), IGNORE, dtype=torch.long) for h in HEADS}
+    shows = torch.tensor([v in SIDE_SHOWN_IN for v in views])
+    for i, rec in enumerate(records):
+        if rec is None:
+            continue
+        for h, values in classes.items():
+            targets[h][i] = values.index(rec[h])
+        targets["part"][i] = int(rec["part"])
+        targets["side_visible"][i] = torch.where(shows, 1, IGNORE) if rec["side"] else 0
+    sizes = {h: len(v) for h, v in classes.items()} | {"part": 2, "side_visible": 2}
+    return targets, sizes
+
+
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
-    """ClipLoss on (random view of the described object, description) plus a within-pair loss (the description
-    against a view of its distractor); returns the checkpoint."""
+    """Train the stand-in encoder (see the module docstring) and save its open_clip state_dict; returns the file."""
     import open_clip
 
     encoder = load_encoder(EncoderSpec(model=cfg.model, pretrained="none", device="cpu"))
     model = encoder.model.train()
     texts: list[str] = []
+    kinds: list[str | None] = []
     targets: list[tuple[Path, str]] = []
     distractors: list[tuple[Path, str]] = []
     for screenshots, labelled in cfg.sources:
-        entries = [a for a in load_annotations(labelled) if a.ans is not None and len(a.objects) == 2]
-        texts += [a.annotation for a in entries]
-        targets += [(Path(screenshots), a.objects[a.ans]) for a in entries]
-        distractors += [(Path(screenshots), a.objects[1 - a.ans]) for a in entries]
+        annotations = load_annotations(labelled)
+        file_kinds = entry_kinds(labelled, len(annotations)) or [None] * len(annotations)
+        chosen = [(a, k) for a, k in zip(annotations, file_kinds, strict=True)
+                  if a.ans is not None and len(a.objects) == 2]
+        texts += [a.annotation for a, _ in chosen]
+        kinds += [k for _, k in chosen]
+        targets += [(Path(screenshots), a.objects[a.ans]) for a, _ in chosen]
+        distractors += [(Path(screenshots), a.objects[1 - a.ans]) for a, _ in chosen]
     objects = list(dict.fromkeys(targets + distractors))
     row = {o: i for i, o in enumerate(objects)}
     sources = {s: ViewSource(s, cfg.views) for s, _ in cfg.sources}
@@ -71,30 +166,54 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     tokens = encoder.tokenizer(texts)
     target_rows = torch.tensor([row[t] for t in targets])
     distractor_rows = torch.tensor([row[d] for d in distractors])
+    showing = [k for k, v in enumerate(cfg.views) if v in SIDE_SHOWN_IN]
+    is_side = np.array([k == "side" for k in kinds]) if cfg.show_described and showing else np.zeros(len(texts), bool)
+    use_heads = bool(cfg.truth) and cfg.aux_weight > 0
+    truth, heads = {}, torch.nn.ModuleDict()
+    if use_heads:
+        truth, sizes = head_targets(objects, load_truth(cfg.truth), cfg.views)
+        width = model.visual.output_dim
+        heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()})
     loss_fn = open_clip.ClipLoss()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                  fused=True)  # one kernel over all 6 M parameters: 5 ms a step on CPU, not 28+
+    optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
+                                  weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed + RANDOM_INIT_SEED)
-    bar = tqdm(range(cfg.steps), desc="contrastive warm-up", disable=not progress)
+    bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
     for _ in bar:
         check_interrupt()
-        pick = torch.from_numpy(rng.choice(len(texts), size=min(cfg.batch_size, len(texts)), replace=False))
-        view = torch.from_numpy(rng.integers(0, len(cfg.views), size=(2, len(pick))))
-        batch = torch.cat([images[target_rows[pick], view[0]], images[distractor_rows[pick], view[1]]])
-        image_features, text_features, scale = model(augment_views(batch, rng) if cfg.augment else batch,
-                                                     tokens[pick])[:3]
+        pick_np = rng.choice(len(texts), size=min(cfg.batch_size, len(texts)), replace=False)
+        view_np = rng.integers(0, len(cfg.views), size=len(pick_np))
+        side = is_side[pick_np]
+        view_np[side] = rng.choice(showing, size=int(side.sum())) if side.any() else view_np[side]
+        pick, view = torch.from_numpy(pick_np), torch.from_numpy(view_np)
+        rows = torch.cat([target_rows[pick], distractor_rows[pick]])
+        views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
+        batch = images[rows, views]
+        raw = model.encode_image(augment_views(batch, rng) if cfg.augment else batch)
+        image_features = torch.nn.functional.normalize(raw, dim=-1)
+        text_features = model.encode_text(tokens[pick], normalize=True)
+        scale = model.logit_scale.exp()
         target, distractor = image_features.chunk(2)
         loss = loss_fn(target, text_features, scale)
         if cfg.pair_weight:  # hard negatives: which of the two objects of its pair the description names
             logits = scale * torch.stack([(target * text_features).sum(-1), (distractor * text_features).sum(-1)], 1)
             loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, torch.zeros_like(pick))
+        if use_heads:
+            aux = [torch.nn.functional.cross_entropy(heads[h](raw), truth[h][rows, views], ignore_index=IGNORE)
+                   for h in HEADS if (truth[h][rows, views] != IGNORE).any()]
+            loss = loss + cfg.aux_weight * torch.stack(aux).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         schedule.step()
         bar.set_postfix(loss=f"{loss.item():.3f}")
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(cfg.out, lambda tmp: torch.save(model.state_dict(), tmp))
+    atomic_write(cfg.out, lambda tmp: torch.save(model.state_dict(), tmp))  # the heads are not part of it
     return cfg.out
+
+
+def write_record(path: Path, record: dict[str, Any]) -> None:
+    """The warm-up's record as JSON (beside its checkpoint)."""
+    atomic_write(path, (json.dumps(record, indent=1) + "\n").encode())

@@ -29,6 +29,12 @@ PALETTE: dict[str, tuple[int, int, int]] = {
     "grey": (135, 135, 135),
 }
 SIDE = "side"  # name of the one-sided part, so tests and analysis can find it
+# Screenshot indices (ShapeNetSem's ring 6..13 at 45-degree steps; view 8 looks from +X, view 12 from -X) from which
+# the one-sided part on +X faces the camera, and from which the body hides it. Measured with the part drawn in a
+# flag colour at 64 px, 6 objects of every category: it covers 6-118 px in views 7-9 and 0-2 px in view 12; views 11
+# and 13 see a sliver of it (0-43 px) and views 6 and 10 its profile (0-105 px), so they are neither.
+SIDE_SHOWN_IN = (7, 8, 9)
+SIDE_HIDDEN_IN = (12,)
 Z_UP_TO_Y_UP = rotation_matrix(-np.pi / 2, [1, 0, 0])
 
 

@@ -1,0 +1,183 @@
+"""How much of each attribute a synthetic benchmark's features carry: linear probes, the acceptance instrument of a
+stand-in encoder (a model can only ground a word the encoder kept).
+
+Each probe is an L2 logistic regression fitted on train objects (or train descriptions) and scored on the held-out
+(val and test) ones:
+
+- images, views averaged (as MATCH sees an object): colour, the part, the one-sided part, the exact count; pairs of
+  one family (the difference of their features): which is taller, wider, has more parts;
+- images, one view at a time: the one-sided part at every view position, and summarised over the views that show it
+  (``SIDE_SHOWN_IN``) and those that hide it (``SIDE_HIDDEN_IN``): a feature that carries the part only where it is
+  visible is what the paper's view context needs;
+- texts (pooled embedding, and the token features MAGiC reads, averaged): what each kind of description says.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from itertools import combinations
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from snare_features.producers.synth.language import differing
+from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN, Attrs
+
+HELD_OUT = ("val", "test")
+PAIR_WORDS = {"height": "taller", "width": "wider", "count": "more parts"}
+SHOWN, HIDDEN = "image, views that show it: side", "image, views that hide it: side"
+
+
+def fit_probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, l2: float = 1e-3) -> np.ndarray:
+    """Predicted classes of `x_test` from a multinomial logistic regression (standardised inputs, LBFGS)."""
+    mean, std = x_train.mean(0), x_train.std(0) + 1e-6
+    xt = torch.tensor((x_train - mean) / std, dtype=torch.float64)
+    classes, y = np.unique(y_train, return_inverse=True)
+    yt = torch.tensor(y)
+    generator = torch.Generator().manual_seed(0)  # the same fit every time
+    linear = torch.nn.Linear(xt.shape[1], len(classes), dtype=torch.float64)
+    with torch.no_grad():
+        linear.weight.copy_(torch.randn(linear.weight.shape, generator=generator, dtype=torch.float64) * 0.01)
+        linear.bias.zero_()
+    optim = torch.optim.LBFGS(linear.parameters(), max_iter=300, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        optim.zero_grad()
+        loss = torch.nn.functional.cross_entropy(linear(xt), yt) + l2 * linear.weight.pow(2).sum()
+        loss.backward()
+        return loss
+
+    optim.step(closure)
+    with torch.no_grad():
+        scores = linear(torch.tensor((x_test - mean) / std, dtype=torch.float64))
+    return classes[scores.argmax(1).numpy()]
+
+
+def score(name: str, x: np.ndarray, y: np.ndarray, held: np.ndarray) -> dict[str, Any]:
+    """One probe's row: held-out accuracy, the majority rate (the train split's most common class on the held-out
+    examples) and the count; accuracy None where train or held-out is empty or train has one class."""
+    if held.all() or not held.any() or len(np.unique(y[~held])) < 2:
+        return {"probe": name, "accuracy": None, "majority": None, "n": int(held.sum())}
+    predicted = fit_probe(x[~held], y[~held], x[held])
+    values, counts = np.unique(y[~held], return_counts=True)
+    return {"probe": name, "accuracy": float((predicted == y[held]).mean()),
+            "majority": float((y[held] == values[counts.argmax()]).mean()), "n": int(held.sum())}
+
+
+def summary_row(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean accuracy and majority over some per-view rows (their probes are fitted view by view)."""
+    done = [r for r in rows if r["accuracy"] is not None]
+    if not done:
+        return {"probe": name, "accuracy": None, "majority": None, "n": sum(r["n"] for r in rows)}
+    return {"probe": name, "accuracy": float(np.mean([r["accuracy"] for r in done])),
+            "majority": float(np.mean([r["majority"] for r in done])), "n": sum(r["n"] for r in done)}
+
+
+def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
+                 views: Sequence[int] | None = None) -> list[dict[str, Any]]:
+    """Probes of the image features `images` (objects x views x dim, rows in `ids` order); `views` are the
+    screenshot indices of the view positions (default: SNARE's 6..13)."""
+    views = list(views) if views is not None else list(range(6, 6 + images.shape[1]))
+    pooled = images.mean(1)
+    held = np.array([objects[i]["split"] in HELD_OUT for i in ids])
+    rows = [score(f"image: {a}", pooled, np.array([str(objects[i][a]) for i in ids]), held)
+            for a in ("colour", "part", "side", "count")]
+    attrs = {i: Attrs(**{k: objects[i][k] for k in Attrs.__dataclass_fields__}) for i in ids}
+    row = {i: k for k, i in enumerate(ids)}
+    for attribute in ("height", "width", "count"):
+        pairs = [(a, b) for a, b in combinations(ids, 2) if objects[a]["family"] == objects[b]["family"]
+                 and attribute in differing(attrs[a], attrs[b])]
+        pairs += [(b, a) for a, b in pairs]  # both orders: no side is the bigger one by position
+        if not pairs:
+            rows.append({"probe": f"image pair: {PAIR_WORDS[attribute]}", "accuracy": None, "majority": None, "n": 0})
+            continue
+        x = np.stack([pooled[row[a]] - pooled[row[b]] for a, b in pairs])
+        y = np.array([getattr(attrs[a], attribute) > getattr(attrs[b], attribute) for a, b in pairs])
+        rows.append(score(f"image pair: {PAIR_WORDS[attribute]}", x, y, np.array([held[row[a]] for a, _ in pairs])))
+    side = np.array([str(objects[i]["side"]) for i in ids])
+    per_view = {v: score(f"image view {v}: side", images[:, k], side, held) for k, v in enumerate(views)}
+    rows.append(summary_row(f"{SHOWN} ({', '.join(map(str, SIDE_SHOWN_IN))})",
+                            [per_view[v] for v in SIDE_SHOWN_IN if v in per_view]))
+    rows.append(summary_row(f"{HIDDEN} ({', '.join(map(str, SIDE_HIDDEN_IN))})",
+                            [per_view[v] for v in SIDE_HIDDEN_IN if v in per_view]))
+    return rows + list(per_view.values())
+
+
+def text_labels(kind: str, target: dict, other: dict) -> str | None:
+    """What a description of `kind` says about its target (None: a kind without a fixed answer here)."""
+    if kind == "colour":
+        return target["colour"]
+    if kind == "size":
+        attribute = "height" if target["height"] != other["height"] else "width"
+        return f"{attribute} {'bigger' if target[attribute] > other[attribute] else 'smaller'}"
+    if kind in ("part", "side"):
+        return str(target[kind])
+    if kind == "count":
+        return str(target["count"])
+    if kind == "count-compare":
+        return "more" if target["count"] > other["count"] else "fewer"
+    return None
+
+
+def labelled_splits(folds: Path) -> dict[str, list[dict]]:
+    """train, val and test entries with labels (test's joined from test_answers.json)."""
+    out = {s: json.loads((folds / f"{s}.json").read_text()) for s in ("train", "val")}
+    answers = json.loads((folds / "test_answers.json").read_text())
+    out["test"] = [e | a for e, a in zip(json.loads((folds / "test.json").read_text()), answers, strict=True)]
+    return out
+
+
+def text_probes(objects: dict[str, dict], folds: Path,
+                read: Callable[[list[str]], tuple[dict, dict]]) -> list[dict[str, Any]]:
+    """Probes of the text features `read(texts)` returns (pooled, mean of tokens), kind by kind."""
+    kinds = json.loads((folds / "kinds.json").read_text())
+    entries = []
+    for split, split_entries in labelled_splits(folds).items():
+        for entry, kind in zip(split_entries, kinds[split], strict=True):
+            target, other = (objects[o] for o in (entry["objects"][entry["ans"]], entry["objects"][1 - entry["ans"]]))
+            entries.append((entry["annotation"], kind, text_labels(kind, target, other), split in HELD_OUT))
+    pooled, tokens = read(sorted({e[0] for e in entries}))
+    rows = []
+    for kind in sorted({e[1] for e in entries}):
+        chosen = [e for e in entries if e[1] == kind and e[2] is not None]
+        y, held = np.array([e[2] for e in chosen]), np.array([e[3] for e in chosen])
+        for name, table in (("pooled", pooled), ("tokens", tokens)):
+            rows.append(score(f"text {name}: {kind}", np.stack([table[e[0]] for e in chosen]), y, held))
+    return rows
+
+
+def probe_store(benchmark: Path, store: str, encoder: str | None = None, texts: bool = True) -> list[dict[str, Any]]:
+    """Every probe of a synthetic benchmark's features in a store (its objects that the store holds)."""
+    from snare_features.store import FeatureStore
+
+    objects = json.loads((Path(benchmark) / "objects.json").read_text())
+    group = FeatureStore(store).group(encoder)
+    stored = set(group.object_ids())
+    ids = [i for i in objects if i in stored]
+    images = group.read_images(ids).astype(np.float32)
+    views = group.attrs.get("views")
+    views = [int(v) for v in views] if isinstance(views, list) and len(views) == images.shape[1] else None
+
+    def read(chosen: list[str]) -> tuple[dict, dict]:
+        got = group.read_texts(chosen)
+        valid = np.arange(got.tokens.shape[1])[None, :] < got.lengths[:, None]
+        mean_tokens = (got.tokens.astype(np.float32) * valid[..., None]).sum(1) / valid.sum(1, keepdims=True)
+        return (dict(zip(chosen, got.pooled.astype(np.float32), strict=True)),
+                dict(zip(chosen, mean_tokens, strict=True)))
+
+    rows = image_probes(objects, images, ids, views)
+    return rows + (text_probes(objects, Path(benchmark) / "folds", read) if texts else [])
+
+
+def format_probes(rows: list[dict[str, Any]]) -> str:
+    """The table: held-out accuracy, the majority-class rate beside it, and the number of held-out examples."""
+    width = max(28, *(len(r["probe"]) for r in rows))
+    lines = [f"{'probe':<{width}} {'held-out acc':>12} {'majority':>9} {'n':>6}"]
+    for r in rows:
+        acc = "-" if r["accuracy"] is None else f"{100 * r['accuracy']:.1f}"
+        maj = "-" if r["majority"] is None else f"{100 * r['majority']:.1f}"
+        lines.append(f"{r['probe']:<{width}} {acc:>12} {maj:>9} {r['n']:>6}")
+    return "\n".join(lines)
