@@ -12,13 +12,17 @@ bootstrap: $(VENV)/.bootstrapped
 demo: bootstrap
 	$(BIN)/snare-feat demo
 
-# The ablation study on the demo's benchmark and store (built, or reused, by `snare-feat demo` first).
-STUDY_DATA := demo_out/benchmark/folds
+# The ablation study, powered for the claims it tests (docs/study.md): an 800-object benchmark with its own
+# stand-in encoder (the demo pipeline, into its own folder), 5 seeds, and only the rows that test a claim
+# (MAGiC, - view context, - object context, MATCH; `--variants`/`--views` give the full table).
+STUDY_OUT := demo_out/study-800
+STUDY_DATA := $(STUDY_OUT)/benchmark/folds
 study: bootstrap
-	$(BIN)/snare-feat demo --out demo_out
+	$(BIN)/snare-feat demo --out $(STUDY_OUT) --objects 800
 	$(BIN)/snare-feat study --train $(STUDY_DATA)/train.json --val $(STUDY_DATA)/val.json \
-		--test $(STUDY_DATA)/test_labelled.json --store demo_out/features.zarr --seeds 0-4 \
-		--epochs 20 --warmup-steps 100 --cluster local:2 --out demo_out/study
+		--test $(STUDY_DATA)/test_labelled.json --store $(STUDY_OUT)/features.zarr --seeds 0-4 \
+		--epochs 20 --warmup-steps 100 --variants no-view-context,no-object-context,match --views "" \
+		--cluster local:2 --out $(STUDY_OUT)/study
 
 test: bootstrap
 	$(BIN)/ruff check .

@@ -52,9 +52,23 @@ def labelled_test_file(folds: Path) -> Path:
 
 
 def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
-    """What the warm-up checkpoint depends on; a checkpoint made with other settings is trained again."""
+    """What the warm-up checkpoint depends on (its recipe included); a checkpoint made with other settings is
+    trained again."""
+    from snare_features.producers.warmup import RECIPE
+
     return {"model": cfg.model, "steps": cfg.warmup_steps, "seed": cfg.seed, "objects": cfg.objects,
-            "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects}
+            "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects, "recipe": RECIPE}
+
+
+def read_warmup_record(path: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
+    """The record beside a warm-up checkpoint if it was made with these settings, else None (train again). The
+    file is read as data only; anything unexpected in it means "not these settings"."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(saved, dict) and saved.get("settings") == settings and isinstance(saved.get("record"), dict)
+    return saved["record"] if ok else None
 
 
 def warmup_checkpoint(out: Path, settings: dict[str, Any]) -> Path:
@@ -88,7 +102,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     from snare_features.encoders import EncoderSpec
     from snare_features.extract import ExtractConfig, run_extract
     from snare_features.producers.synth import synthesize
-    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
+    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup, warmup_record, write_record
     from snare_features.sources import ViewSource
 
     started = time.perf_counter()
@@ -108,15 +122,17 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         checkpoint, corpus = warmup_checkpoint(out, settings), out / "pretrain" / f"{cfg.pretrain_objects}-objects"
         settings_file = checkpoint.with_suffix(".json")
         say(
-            f"[2/5] NO CLIP WEIGHTS: the encoder is a small open_clip model ({Path(cfg.model).name}) trained "
-            f"from random init for {cfg.warmup_steps} steps with open_clip's contrastive loss on renders and "
-            f"descriptions of a separate corpus of {cfg.pretrain_objects} other synthetic objects (seed "
-            f"{cfg.seed + 1000}, none of them in the benchmark) plus the benchmark's TRAIN split; val and test "
-            f"objects are never seen. It is not CLIP; accuracies are not comparable to the paper's."
+            f"[2/5] NO CLIP WEIGHTS: the encoder is a stand-in, a small open_clip model ({Path(cfg.model).name}) "
+            f"trained from random init for {cfg.warmup_steps} steps with open_clip's contrastive loss and per-view "
+            f"heads that read the generator's ground truth (part, count, colour, one-sided part in view; dropped "
+            f"before features are written) on renders and descriptions of a separate corpus of "
+            f"{cfg.pretrain_objects} other synthetic objects (seed {cfg.seed + 1000}, none of them in the "
+            f"benchmark) plus the benchmark's TRAIN split; val and test objects are never seen. It is not CLIP; "
+            f"accuracies are not comparable to the paper's."
         )
-        if not (checkpoint.exists() and settings_file.exists()
-                and json.loads(settings_file.read_text()) == settings):
-            sources = [(bench / "screenshots", folds / "train.json")]
+        encoder_record = read_warmup_record(settings_file, settings) if checkpoint.exists() else None
+        if encoder_record is None:
+            sources, truth = [(bench / "screenshots", folds / "train.json")], [bench / "objects.json"]
             if cfg.pretrain_objects:
                 synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=64,
                            progress=cfg.progress)
@@ -126,13 +142,16 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 labelled_test_file(corpus / "folds")
                 sources += [(corpus / "screenshots", corpus / "folds" / f"{s}.json")
                             for s in ("train", "val", "test_labelled")]
-            contrastive_warmup(
-                WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed),
-                progress=cfg.progress,
-            )
-            atomic_write(settings_file, json.dumps(settings).encode())  # after the checkpoint: a kill redoes it
+                truth.append(corpus / "objects.json")
+            # ground truth is looked up for the warm-up's own objects only: the benchmark's TRAIN objects and the corpus
+            warmup = WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed,
+                                  truth=tuple(truth))
+            contrastive_warmup(warmup, progress=cfg.progress)
+            encoder_record = warmup_record(warmup)
+            write_record(settings_file, {"settings": settings, "record": encoder_record})  # after the checkpoint
         pretrained = str(checkpoint)
     else:
+        encoder_record = None
         say(f"[2/5] encoder: {cfg.model} with weights {pretrained}")
     lap("warm-up")
     store = out / "features.zarr"
@@ -144,6 +163,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             source=ViewSource(bench / "screenshots"),
             annotations=splits,
             encoder=EncoderSpec(cfg.model, pretrained, "auto", "fp32"),
+            encoder_training=encoder_record,
             store=str(store),
             workers=cfg.workers,
             progress=cfg.progress,
@@ -184,6 +204,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "encoder_key": summary.encoder_key,
         "benchmark": str(bench),
         "encoder_weights": pretrained,
+        "encoder_training": encoder_record,
         "seconds": round(time.perf_counter() - started),
         "stage_seconds": stages,
     }

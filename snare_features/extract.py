@@ -46,6 +46,7 @@ class ExtractConfig:
     retry_bad: bool = False  # re-encode only the units holding rows recorded as bad (a fixed view file)
     unit_rows: dict[str, int] | None = None  # override chunk/unit lengths (tests, tuning)
     progress: bool = True
+    encoder_training: dict[str, Any] | None = None  # how a stand-in encoder was trained (the demo's warm-up record)
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
@@ -97,7 +98,7 @@ def group_spec(encoder: Encoder, cfg: ExtractConfig) -> GroupSpec:
             "weights_hash": encoder.weights_hash,
             **record(encoder.spec, encoder.model_name, encoder.model_config),
             "versions": versions_of("snare-feat", "open_clip_torch", "torch", "zarr", "numpy"),
-        })
+        } | ({"encoder_training": cfg.encoder_training} if cfg.encoder_training else {}))
 
 
 def open_encoder_group(cfg: ExtractConfig, encoder: Encoder, key: str | None = None) -> GroupWriter:

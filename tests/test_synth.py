@@ -244,3 +244,33 @@ def test_synth_into_a_folder_that_is_not_ours_is_refused_and_nothing_is_overwrit
     assert (out / "folds" / "train.json").read_text() == '["a user\'s annotations"]'
     assert (out / "objects.json").read_text() == '{"a user\'s": "objects"}'
     assert sorted(p.name for p in out.rglob("*")) == ["folds", "objects.json", "train.json"]
+
+
+def test_one_sided_part_descriptions_are_of_pairs_that_differ_in_nothing_else() -> None:
+    """View context is tested where only the views that show the one-sided part tell the pair apart: every entry
+    about it is a same-family pair differing in that part alone, and every family holds such a pair."""
+    from snare_features.producers.synth.language import differing
+
+    objects, folds = make_benchmark(320, seed=0)
+    by_id = {o.object_id: o for o in objects}
+    side = [e for entries in folds.values() for e in entries if e["kind"] == "side"]
+    assert side
+    for e in side:
+        a, b = (by_id[o] for o in e["objects"])
+        assert a.family == b.family and differing(a.attrs, b.attrs) == ["side"], e
+    families = {o.family for o in objects}
+    with_pair = {by_id[e["objects"][0]].family for e in side}
+    assert with_pair == families
+
+
+def test_every_kind_has_enough_entries_in_val_and_test_at_the_demo_size() -> None:
+    """The default demo benchmark (320 objects, seed 0) asks every kind often enough to be measured per kind, and
+    comparatives and count comparisons are in both held-out splits."""
+    from collections import Counter
+
+    from snare_features.producers.synth.language import KINDS
+
+    _, folds = make_benchmark(320, seed=0)
+    for split, least in (("val", 20), ("test", 35)):
+        counts = Counter(e["kind"] for e in folds[split])
+        assert set(counts) == set(KINDS) and min(counts.values()) >= least, (split, counts)

@@ -34,6 +34,7 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.shapes import SIDE_SHOWN_IN
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
+RECIPE = "stand-in v2: contrastive, same-view hard negatives, view-matched one-sided descriptions, ground-truth heads"
 HEADS = ("category", "colour", "part", "count", "side_visible")  # per-view auxiliary targets (warm-up only)
 IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
 KINDS_FILE = "kinds.json"  # beside a synthetic benchmark's folds: each entry's kind, split by split
@@ -73,8 +74,8 @@ def objectives(cfg: WarmupConfig) -> list[str]:
 def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
     """How the stand-in encoder was trained: what the demo writes beside its checkpoint and reports."""
     return {"stand_in": True, "note": "a small open_clip model trained from random init here; not CLIP",
-            "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr, "seed": cfg.seed,
-            "objectives": objectives(cfg), "augment": cfg.augment,
+            "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
+            "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 

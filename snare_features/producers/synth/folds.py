@@ -26,6 +26,10 @@ SIZE_RATIO = (1.5, 1.8)  # a changed height or width differs at least this much:
 P_VISUAL = 0.47  # pairs that differ only in colour must be visual, so ask a little under half
 ENTRIES_PER_PAIR = 3
 P_EXTRA_ENTRY = 0.17  # about 6.3 entries per object, as SNARE's 50,000 entries over 7,900 objects
+# A pair that differs only in the one-sided part is the test of view context (only the views that show the part tell
+# the two apart), and it is the only pair whose descriptions may be about that part: every family has one, and it
+# gets more descriptions, so the kind holds enough entries to be measured on a demo-size test split.
+SIDE_ONLY_ENTRIES = 6
 
 
 @dataclass(frozen=True)
@@ -38,7 +42,9 @@ class SynthObject:
     split: str
 
 
-GENERATOR_VERSION = 1  # bump when a shape builder or the palette changes: the same attributes then make another mesh
+# bump when a shape builder, the palette or the mix of pairs and descriptions changes (2: every family has a pair
+# differing only in the one-sided part, and only such pairs are described by it; more count comparisons)
+GENERATOR_VERSION = 2
 
 
 def object_id(attrs: Attrs) -> str:
@@ -94,9 +100,11 @@ def family_sizes(n_objects: int) -> list[int]:
 
 
 def make_family(rng: np.random.Generator, category: str, size: int) -> list[Attrs]:
-    """A base object and size - 1 variants, each changing a different attribute."""
+    """A base object and size - 1 variants, each changing a different attribute; one of them always the one-sided
+    part, so the family holds a pair that differs in it alone."""
     base = sample_base(rng, category)
-    changed = rng.choice([*SHAPE_ATTRIBUTES, "colour"], size=size - 1, replace=False)
+    others = [a for a in (*SHAPE_ATTRIBUTES, "colour") if a != "side"]
+    changed = ["side", *rng.choice(others, size=size - 2, replace=False)] if size >= 2 else []
     return [base, *(vary(rng, base, str(a)) for a in changed)]
 
 
@@ -125,8 +133,11 @@ def assign_splits(rng: np.random.Generator, categories: list[str], unseen: str) 
 
 def pair_entries(rng: np.random.Generator, a: SynthObject, b: SynthObject) -> list[dict]:
     """SNARE entries for one pair: a few descriptions, each of a random target, visual or blind."""
-    n = ENTRIES_PER_PAIR + int(rng.random() < P_EXTRA_ENTRY)
-    has_shape_difference = any(k != "colour" for k in differing(a.attrs, b.attrs))
+    diff = differing(a.attrs, b.attrs)
+    n = SIDE_ONLY_ENTRIES if diff == ["side"] else ENTRIES_PER_PAIR + int(rng.random() < P_EXTRA_ENTRY)
+    # only the one-sided part tells them apart but for colour: described by colour (visual), never by the part,
+    # so every description of the one-sided part is of a pair that differs in nothing else
+    has_shape_difference = any(k != "colour" for k in diff) and diff != ["side", "colour"]
     entries: list[dict] = []
     seen: set[tuple[str, str]] = set()
     for _ in range(4 * n):

@@ -42,6 +42,7 @@ COUNT_TEMPLATES = ("the {np} with {n} {noun}", "a {np} with {n} {noun}", "the {n
                    "{np} with {n} {noun}")
 MORE_TEMPLATES = ("the {np} with more {plural}", "the {np} that has more {plural}")
 FEWER_TEMPLATES = ("the {np} with fewer {plural}", "the {np} that has fewer {plural}")
+P_COUNT_COMPARE = 0.5  # of count descriptions, the share that compares ("more legs"): the rarest kind otherwise
 COLOUR_TEMPLATES = ("the {c} {noun}", "a {c} {noun}", "the {c} one", "the {noun} that is {c}", "{c} {noun}")
 
 
@@ -61,7 +62,7 @@ def colour_word(rng: np.random.Generator, colour: str) -> str:
 def count_phrase(rng: np.random.Generator, cat: Category, target: Attrs, other: Attrs, np_: str) -> str:
     """Exact counts ("with three legs") or comparisons ("with more legs")."""
     singular, plural = cat.count_noun
-    if rng.random() < 0.3:
+    if rng.random() < P_COUNT_COMPARE:
         return pick(rng, MORE_TEMPLATES if target.count > other.count else FEWER_TEMPLATES).format(
             np=np_, plural=plural)
     n = target.count
@@ -104,7 +105,8 @@ def phrase(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool,
            with_kind: bool = False) -> str | tuple[str, str]:
     """A description true of ``target`` and false of ``other``; visual ones name the target's colour (and,
     with ``with_kind``, what it is about: colour, a comparative size, an exact count or a count comparison,
-    a part, or the one-sided part, which only some views show).
+    a part, or the one-sided part, which only some views show; only a pair differing in nothing else of its shape
+    is described by the one-sided part).
 
     Raises ValueError for a blind description of a pair that differs only in colour.
     """
@@ -119,10 +121,11 @@ def _phrase(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool)
     if not visual and not shape:
         raise ValueError("a blind description needs a shape difference")
     noun = pick(rng, cat.nouns) if rng.random() < 0.75 else "one"
-    if visual and "colour" in diff and (not shape or rng.random() < 0.5):
+    if visual and "colour" in diff and (not shape or shape == ["side"] or rng.random() < 0.5):
         colour = pick(rng, COLOUR_TEMPLATES).format(c=colour_word(rng, target.colour), noun=pick(rng, cat.nouns))
         return colour, "colour"
-    attribute = pick(rng, shape)
+    # the one-sided part is described only where it is the one shape difference: a pair told apart by it alone
+    attribute = pick(rng, [k for k in shape if k != "side"] or shape)
     np_ = f"{colour_word(rng, target.colour)} {noun}" if visual else noun
     if attribute in ("height", "width"):
         key = (attribute, getattr(target, attribute) > getattr(other, attribute))

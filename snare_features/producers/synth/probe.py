@@ -28,6 +28,7 @@ from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN,
 
 HELD_OUT = ("val", "test")
 PAIR_WORDS = {"height": "taller", "width": "wider", "count": "more parts"}
+L2_GRID = (1e-3, 1e-2, 1e-1, 1.0)
 SHOWN, HIDDEN = "image, views that show it: side", "image, views that hide it: side"
 
 
@@ -56,12 +57,32 @@ def fit_probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, l2: 
     return classes[scores.argmax(1).numpy()]
 
 
-def score(name: str, x: np.ndarray, y: np.ndarray, held: np.ndarray) -> dict[str, Any]:
+def choose_l2(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 3) -> float:
+    """The L2 weight of L2_GRID with the best accuracy in cross-validation over the train examples, folds by group
+    (a family's objects stay together): a few hundred train objects and 64+ features overfit a weak penalty."""
+    fold = np.unique(groups, return_inverse=True)[1] % folds
+    best, best_acc = L2_GRID[0], -1.0
+    for l2 in L2_GRID:
+        hits = 0
+        for k in range(folds):
+            test = fold == k
+            if test.all() or not test.any() or len(np.unique(y[~test])) < 2:
+                continue
+            hits += int((fit_probe(x[~test], y[~test], x[test], l2) == y[test]).sum())
+        if hits > best_acc:
+            best, best_acc = l2, hits
+    return best
+
+
+def score(name: str, x: np.ndarray, y: np.ndarray, held: np.ndarray,
+          groups: np.ndarray | None = None) -> dict[str, Any]:
     """One probe's row: held-out accuracy, the majority rate (the train split's most common class on the held-out
-    examples) and the count; accuracy None where train or held-out is empty or train has one class."""
+    examples) and the count; accuracy None where train or held-out is empty or train has one class. The L2 weight
+    is chosen on train alone (`choose_l2`, folds by `groups`) where groups are given."""
     if held.all() or not held.any() or len(np.unique(y[~held])) < 2:
         return {"probe": name, "accuracy": None, "majority": None, "n": int(held.sum())}
-    predicted = fit_probe(x[~held], y[~held], x[held])
+    l2 = choose_l2(x[~held], y[~held], groups[~held]) if groups is not None else L2_GRID[0]
+    predicted = fit_probe(x[~held], y[~held], x[held], l2)
     values, counts = np.unique(y[~held], return_counts=True)
     return {"probe": name, "accuracy": float((predicted == y[held]).mean()),
             "majority": float((y[held] == values[counts.argmax()]).mean()), "n": int(held.sum())}
@@ -79,11 +100,13 @@ def summary_row(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
 def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
                  views: Sequence[int] | None = None) -> list[dict[str, Any]]:
     """Probes of the image features `images` (objects x views x dim, rows in `ids` order); `views` are the
-    screenshot indices of the view positions (default: SNARE's 6..13)."""
+    screenshot indices of the view positions (default: SNARE's 6..13). Per-view rows are named by position
+    (view 0 is the first stored view: screenshot 6 for SNARE's ring)."""
     views = list(views) if views is not None else list(range(6, 6 + images.shape[1]))
     pooled = images.mean(1)
     held = np.array([objects[i]["split"] in HELD_OUT for i in ids])
-    rows = [score(f"image: {a}", pooled, np.array([str(objects[i][a]) for i in ids]), held)
+    family = np.array([objects[i]["family"] for i in ids])
+    rows = [score(f"image: {a}", pooled, np.array([str(objects[i][a]) for i in ids]), held, family)
             for a in ("colour", "part", "side", "count")]
     attrs = {i: Attrs(**{k: objects[i][k] for k in Attrs.__dataclass_fields__}) for i in ids}
     row = {i: k for k, i in enumerate(ids)}
@@ -96,14 +119,14 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
             continue
         x = np.stack([pooled[row[a]] - pooled[row[b]] for a, b in pairs])
         y = np.array([getattr(attrs[a], attribute) > getattr(attrs[b], attribute) for a, b in pairs])
-        rows.append(score(f"image pair: {PAIR_WORDS[attribute]}", x, y, np.array([held[row[a]] for a, _ in pairs])))
+        rows.append(score(f"image pair: {PAIR_WORDS[attribute]}", x, y, np.array([held[row[a]] for a, _ in pairs]),
+                          np.array([objects[a]["family"] for a, _ in pairs])))
     side = np.array([str(objects[i]["side"]) for i in ids])
-    per_view = {v: score(f"image view {v}: side", images[:, k], side, held) for k, v in enumerate(views)}
-    rows.append(summary_row(f"{SHOWN} ({', '.join(map(str, SIDE_SHOWN_IN))})",
-                            [per_view[v] for v in SIDE_SHOWN_IN if v in per_view]))
-    rows.append(summary_row(f"{HIDDEN} ({', '.join(map(str, SIDE_HIDDEN_IN))})",
-                            [per_view[v] for v in SIDE_HIDDEN_IN if v in per_view]))
-    return rows + list(per_view.values())
+    per_view = [score(f"image view {k}: side", images[:, k], side, held, family) for k in range(len(views))]
+    for name, chosen in ((SHOWN, SIDE_SHOWN_IN), (HIDDEN, SIDE_HIDDEN_IN)):  # named by view position, like the rows
+        positions = [k for k, v in enumerate(views) if v in chosen]
+        rows.append(summary_row(f"{name} (view {', '.join(map(str, positions))})", [per_view[k] for k in positions]))
+    return rows + per_view
 
 
 def text_labels(kind: str, target: dict, other: dict) -> str | None:
