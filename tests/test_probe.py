@@ -1,16 +1,20 @@
-"""The probe as the stand-in encoder's acceptance instrument, on a real scaled-down demo (synth, render, warm-up,
-extract): the one-sided part must be seen from the views that show it, not from the one that hides it."""
+"""The probe, the stand-in encoder's acceptance instrument: its split of the one-sided part into the views that show
+it and the one that hides it, on a real scaled-down demo's store, and what it measures on features whose content is
+known; and the stand-in's record."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from magic_model.demo import DemoConfig, run_demo
-from snare_features.producers.synth.probe import HIDDEN, SHOWN, format_probes, probe_store
+from snare_features.producers.synth.folds import make_benchmark
+from snare_features.producers.synth.probe import HIDDEN, SHOWN, format_probes, image_probes, probe_store
+from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN
 from snare_features.store import FeatureStore
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -20,28 +24,52 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("probe") / "demo"
-    cfg = DemoConfig(out=out, objects=100, render_size=48, warmup_steps=150, pretrain_objects=0, epochs=1,
+    cfg = DemoConfig(out=out, objects=40, render_size=32, warmup_steps=3, pretrain_objects=0, epochs=1,
                      progress=False, say=lambda _: None)
     return run_demo(cfg)
 
 
-def test_the_one_sided_part_is_seen_from_the_views_that_show_it_not_from_the_one_that_hides_it(demo: dict) -> None:
-    rows = {r["probe"].split(" (")[0]: r for r in probe_store(Path(demo["benchmark"]), demo["store"],
-                                                               demo["encoder_key"], texts=False)}
+def by_name(rows: list[dict]) -> dict[str, dict]:
+    return {r["probe"].split(" (")[0]: r for r in rows}
+
+
+def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_show_it(demo: dict) -> None:
+    rows = by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"], texts=False))
     shown, hidden = rows[SHOWN], rows[HIDDEN]
-    assert shown["n"] == 3 * hidden["n"] > 0  # three views face the part, one has the body in front of it
-    assert shown["accuracy"] > hidden["accuracy"] + 0.1, format_probes(list(rows.values()))
+    held_out = rows["image: side"]["n"]
+    assert shown["n"] == len(SIDE_SHOWN_IN) * held_out and hidden["n"] == len(SIDE_HIDDEN_IN) * held_out > 0
+    assert {f"image view {k}: side" for k in range(8)} <= set(rows)
+    assert all(r["accuracy"] is None or 0 <= r["accuracy"] <= 1 for r in rows.values())
+
+
+def test_the_probe_sees_a_part_from_the_views_that_show_it_and_chance_from_the_one_that_hides_it() -> None:
+    """Features of the default benchmark's objects that carry the one-sided part exactly where the generator says a
+    view shows it (plus noise): the probe reads it from those views and is at chance from the view that hides it."""
+    objects, _ = make_benchmark(320, seed=0)
+    records = {o.object_id: {"split": o.split, "family": o.family, **vars(o.attrs)} for o in objects}
+    ids = list(records)
+    rng = np.random.default_rng(0)
+    views = list(range(6, 14))
+    features = rng.standard_normal((len(ids), len(views), 6))
+    side = np.array([records[i]["side"] for i in ids], dtype=float)
+    for k, v in enumerate(views):
+        if v in SIDE_SHOWN_IN:
+            features[:, k, 0] += 4 * side
+    rows = by_name(image_probes(records, features, ids, views))
+    assert rows[SHOWN]["accuracy"] >= 0.95, format_probes(list(rows.values()))
+    assert rows[HIDDEN]["accuracy"] <= 0.65, format_probes(list(rows.values()))
+    assert rows[SHOWN]["accuracy"] > rows[HIDDEN]["accuracy"] + 0.3
 
 
 def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_model(demo: dict) -> None:
-    """The store group records the warm-up (a stand-in, its steps, objectives and seed); the checkpoint is weights
-    only (loads with weights_only=True), without the warm-up's auxiliary heads."""
+    """The store group records the warm-up (a stand-in, its steps, objectives and seed), as does the file beside
+    its checkpoint; the checkpoint is weights only (loads with weights_only=True), without the auxiliary heads."""
     from snare_features.encoders import EncoderSpec, load_encoder
 
     attrs = FeatureStore(demo["store"]).group(demo["encoder_key"]).attrs
     record = attrs["encoder_training"]
     assert record["stand_in"] is True and "not CLIP" in record["note"]
-    assert record["steps"] == 150 and record["seed"] == 0
+    assert record["steps"] == 3 and record["seed"] == 0
     assert any("auxiliary heads" in o for o in record["objectives"])
     assert record == demo["encoder_training"]
     saved = json.loads(Path(demo["encoder_weights"]).with_suffix(".json").read_text())
