@@ -184,7 +184,7 @@ def snapshot(url: str) -> dict[str, Any]:
     for name in ("object_id", "image", "text", "text_tokens", "text_length", "text_token_id", "text_pooled"):
         arr = group.array(name)[:]
         out[name] = (arr.shape, str(arr.dtype), arr.tolist() if arr.dtype.kind in "OTU" else arr.tobytes())
-    out["attrs"] = {k: v for k, v in group.attrs.items() if k != "created"}
+    out["attrs"] = {k: v for k, v in group.attrs.items() if k not in ("created", "extractions")}  # when and where
     for kind in ("object", "text"):
         paths = sorted(store.fs.glob(f"{store.root}/_units/{group.key}/{kind}/*.json"))
         out[f"markers/{kind}"] = {p.rsplit("/", 1)[1]: {k: v for k, v in json.loads(store.fs.cat_file(p)).items()
@@ -203,7 +203,7 @@ def assert_same_store(url: str, reference: str) -> None:
 
 
 def counts(summary: ExtractSummary) -> dict[str, Any]:
-    return {k: v for k, v in summary.as_dict().items() if k not in ("seconds", "images_per_s", "store")}
+    return {k: v for k, v in summary.as_dict().items() if k not in ("seconds", "images_per_s", "store", "devices")}
 
 
 @contextlib.contextmanager
