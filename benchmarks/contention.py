@@ -23,7 +23,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICIES = {"spin (before)": {"GOMP_SPINCOUNT": "300000"},  # libgomp's own default, spelled out: kept as the user's
-            "passive (now)": {}}  # the console script / runtime.quiet_openmp default
+            "passive (now)": {},  # the console script / runtime.quiet_openmp default
+            "short spin": {"GOMP_SPINCOUNT": "10000"}}  # a candidate middle way: spin briefly, then sleep
+DEFAULT_POLICIES = ("spin (before)", "passive (now)")
 FIGURES = ("warmup", "train-fp32", "train-bf16", "extract", "parallel")
 UNITS = {"warmup": "ms/step", "train-fp32": "samples/s", "train-bf16": "samples/s", "extract": "images/s",
          "parallel": "s"}
@@ -176,6 +178,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--burners", default="0,1,2")
     parser.add_argument("--figures", default=",".join(FIGURES))
+    parser.add_argument("--policies", default=",".join(DEFAULT_POLICIES), help=f"of {', '.join(POLICIES)}")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--work", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -197,7 +200,7 @@ def main() -> None:
             try:
                 time.sleep(2)
                 for name in figures:
-                    for label, policy in POLICIES.items():
+                    for label, policy in ((p, POLICIES[p]) for p in args.policies.split(",")):
                         loads.setdefault(k, []).append(os.getloadavg()[0])
                         results[name, label, k] = measure(name, policy, work)
                         print(f"  {name:<11} {label:<14} burners={k}: {results[name, label, k]:.1f} "
@@ -209,8 +212,9 @@ def main() -> None:
           + ", ".join(f"{k} burner(s) {min(v):.1f}-{max(v):.1f}" for k, v in loads.items()))
     print("\n| figure | policy | " + " | ".join(f"{k} burner(s)" for k in levels) + " | slowdown vs fair share |")
     print("|---|---|" + "---:|" * len(levels) + "---|")
+    policies = args.policies.split(",")
     for name in figures:
-        for label in POLICIES:
+        for label in policies:
             cells, worst = [], 0.0
             for k in levels:
                 value = results[name, label, k]
@@ -220,7 +224,7 @@ def main() -> None:
                 worst = max(worst, slow / fair)
                 cells.append(f"{value:,.1f}" + (f" ({slow:.1f}x)" if k else ""))
             print(f"| {name} ({UNITS[name]}) | {label} | " + " | ".join(cells) + f" | {worst:.2f}x |")
-    if levels[0] == 0:
+    if levels[0] == 0 and set(DEFAULT_POLICIES) <= set(policies):
         print("\nquiet machine, passive vs spin: " + ", ".join(
             f"{name} {_ratio(results, name, levels[0]):+.0%}" for name in figures))
 
