@@ -15,6 +15,7 @@ import argparse
 import importlib.util
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -179,6 +180,7 @@ def main() -> None:
     parser.add_argument("--burners", default="0,1,2")
     parser.add_argument("--figures", default=",".join(FIGURES))
     parser.add_argument("--policies", default=",".join(DEFAULT_POLICIES), help=f"of {', '.join(POLICIES)}")
+    parser.add_argument("--repeats", type=int, default=1, help="measurements per cell (the table shows the median)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--work", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -202,7 +204,8 @@ def main() -> None:
                 for name in figures:
                     for label, policy in ((p, POLICIES[p]) for p in args.policies.split(",")):
                         loads.setdefault(k, []).append(os.getloadavg()[0])
-                        results[name, label, k] = measure(name, policy, work)
+                        results[name, label, k] = statistics.median(
+                            measure(name, policy, work) for _ in range(max(1, args.repeats)))
                         print(f"  {name:<11} {label:<14} burners={k}: {results[name, label, k]:.1f} "
                               f"{UNITS[name]} (load {loads[k][-1]:.1f})", file=sys.stderr)
             finally:
