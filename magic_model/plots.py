@@ -73,6 +73,7 @@ def plot_comparison(runs: Mapping[str, Sequence[dict[str, Any]]], path: Path, ch
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(10, 4))
     for name, metrics in runs.items():
@@ -93,6 +94,7 @@ def plot_comparison(runs: Mapping[str, Sequence[dict[str, Any]]], path: Path, ch
     for ax in (ax_loss, ax_acc):
         ax.grid(alpha=0.3)
         ax.legend()
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole numbers (not 2.5, 7.5)
     save_figure(fig, path)
 
 
