@@ -283,10 +283,14 @@ def correct_rows(rows: dict[str, Any]) -> None:
     """Add `p_adjusted` beside `p` to every row's "all" test against MAGiC, split by split (one family a split:
     the table's rows)."""
     for split in ("val", "test"):
-        tests = [row[split]["all"]["vs_magic"] for row in rows.values()
-                 if split in row and row[split]["all"]["vs_magic"] is not None]
-        for test, adjusted in zip(tests, adjust_p([t["p"] for t in tests]), strict=True):
-            test["p_adjusted"] = adjusted
+        add_adjusted_p([row[split]["all"]["vs_magic"] for row in rows.values() if split in row])
+
+
+def add_adjusted_p(tests: Sequence[dict[str, Any] | None]) -> None:
+    """Give each Welch test of one family (None: not tested) its BH-adjusted p beside the raw one."""
+    tested = [t for t in tests if t is not None]
+    for test, adjusted in zip(tested, adjust_p([t["p"] for t in tested]), strict=True):
+        test["p_adjusted"] = adjusted
 
 
 def claim_accuracy(run: dict[str, Any], kinds: tuple[str, ...] | None) -> float | None:
@@ -317,9 +321,7 @@ def claim_tests(scores: dict[str, dict[str, list[dict[str, Any]]]]) -> list[dict
                              "variant_mean": seed_mean(other), "test": welch(magic, other)}
         out.append(result)
     for split in ("val", "test"):
-        tests = [c[split]["test"] for c in out if split in c and c[split]["test"] is not None]
-        for test, adjusted in zip(tests, adjust_p([t["p"] for t in tests]), strict=True):
-            test["p_adjusted"] = adjusted
+        add_adjusted_p([c[split]["test"] for c in out if split in c])
     return out
 
 
