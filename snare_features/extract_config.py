@@ -66,7 +66,8 @@ def extract_config_for_group(store: str, key: str, *, screenshots: str | Path | 
                              max_pixels: int = DEFAULT_MAX_PIXELS, **settings: Any) -> tuple[ExtractConfig, Encoder]:
     """More rows for group `key` of `store` (`extract --encoder KEY`): the config and the group's very encoder,
     loaded from its record (`pretrained`: where its weights are now, checked by sha256; `model` is checked too).
-    `views`, `precision` and `dtype` may be given only as the group has them. Without a views source the
+    `views`, `precision` and `dtype` may be given only as the group has them (precision auto means "as the group
+    has it": its features are all made at one concrete precision). Without a views source the
     annotations add texts only (`objects_left_out` names the objects they then miss). Run it with
     `run_extract(cfg, encoder=encoder)`."""
     from snare_features.encoder_record import load_group_encoder
@@ -78,7 +79,7 @@ def extract_config_for_group(store: str, key: str, *, screenshots: str | Path | 
     recorded_views = tuple(int(v) for v in attrs.get("views") or ())
     for option, value, recorded in (("views", views, recorded_views), ("precision", precision, attrs.get("precision")),
                                     ("dtype", dtype, attrs.get("dtype"))):
-        if value is None:
+        if value is None or (option == "precision" and value == AUTO):
             continue
         mine = _view_numbers(value) if option == "views" else value
         if mine != recorded:

@@ -654,7 +654,8 @@ def test_more_rows_for_a_group_from_python_with_nothing_but_its_key(tmp_path):
         extract_config_for_group(first.store, key, annotations=[more], views="0-3", device="cpu")
 
     texts_only, encoder = extract_config_for_group(first.store, key, annotations=[more], device="cpu",
-                                                   progress=False, unit_rows=SMALL_UNITS)
+                                                   precision="auto", progress=False, unit_rows=SMALL_UNITS)
+    assert texts_only.encoder.precision == "fp32"  # auto: as the group has it
     assert texts_only.views == tuple(range(6, 14)) and texts_only.dtype == "float32"
     assert objects_left_out(texts_only, key) == IDS[10:16]
     summary = run_extract(texts_only, encoder=encoder)
