@@ -123,7 +123,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     pretrained = cfg.pretrained
     if pretrained is None:
         settings = warmup_settings(cfg)
-        checkpoint, corpus = warmup_checkpoint(out, settings), out / "pretrain" / f"{cfg.pretrain_objects}-objects"
+        checkpoint = warmup_checkpoint(out, settings)
+        corpus = out / "pretrain" / f"{cfg.pretrain_objects}-objects-{cfg.render_size}px"  # rendered as the benchmark
         settings_file = checkpoint.with_suffix(".json")
         say(
             f"[2/5] NO CLIP WEIGHTS: the encoder is a stand-in, a small open_clip model ({Path(cfg.model).name}) "
@@ -138,7 +139,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         if encoder_record is None:
             sources, truth = [(bench / "screenshots", folds / "train.json")], [bench / "objects.json"]
             if cfg.pretrain_objects:
-                synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=64,
+                synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=cfg.render_size,
                            progress=cfg.progress)
                 ids = json.loads((corpus / "objects.json").read_text()).keys()
                 if set(ids) & set(json.loads((bench / "objects.json").read_text())):

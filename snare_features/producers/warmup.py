@@ -34,7 +34,8 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.shapes import SIDE_SHOWN_IN
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = "stand-in v2: contrastive, same-view hard negatives, view-matched one-sided descriptions, ground-truth heads"
+RECIPE = ("stand-in v3: contrastive, same-view hard negatives, view-matched one-sided descriptions, ground-truth heads "
+          "x10")
 HEADS = ("category", "colour", "part", "count", "side_visible")  # per-view auxiliary targets (warm-up only)
 IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
 KINDS_FILE = "kinds.json"  # beside a synthetic benchmark's folds: each entry's kind, split by split
@@ -54,7 +55,10 @@ class WarmupConfig:
     seed: int = 0
     views: tuple[int, ...] = DEFAULT_VIEWS
     truth: tuple[Path, ...] = ()  # objects.json files of synthetic benchmarks: the auxiliary heads' targets
-    aux_weight: float = 1.0  # weight of the mean of the auxiliary heads' losses (0: none)
+    # weight of the mean of the auxiliary heads' losses (0: none). Measured on the default demo (probe, held out,
+    # 2,500 steps): x1 part 85 / one-sided part averaged 64 / from the views that show it 67; x4 94 / 79 / 87;
+    # x10 98 / 85 / 88 (corpus rendered at the benchmark's 96 px), the hiding view staying near chance (51-57)
+    aux_weight: float = 10.0
     show_described: bool = True  # a one-sided-part description gets a view that shows the part (needs kinds.json)
 
 
