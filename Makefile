@@ -14,15 +14,17 @@ demo: bootstrap
 
 # The ablation study, powered for the claims it tests (docs/study.md): an 800-object benchmark with its own
 # stand-in encoder (the demo pipeline, into its own folder), 5 seeds, and only the rows that test a claim
-# (MAGiC, - view context, - object context, MATCH; `--variants`/`--views` give the full table).
+# (MAGiC, - view context, - object context, MATCH; `--variants`/`--views` give the full table). 10 epochs: MAGiC's
+# validation plateaus from epoch 6 at this size. One process with 2 threads, not --cluster local:2: two 1-thread
+# workers took 1.5x longer per pair of runs on this 2-core machine (measured 2026-12-22).
 STUDY_OUT := demo_out/study-800
 STUDY_DATA := $(STUDY_OUT)/benchmark/folds
 study: bootstrap
 	$(BIN)/snare-feat demo --out $(STUDY_OUT) --objects 800
 	$(BIN)/snare-feat study --train $(STUDY_DATA)/train.json --val $(STUDY_DATA)/val.json \
 		--test $(STUDY_DATA)/test_labelled.json --store $(STUDY_OUT)/features.zarr --seeds 0-4 \
-		--epochs 20 --warmup-steps 100 --variants no-view-context,no-object-context,match --views "" \
-		--cluster local:2 --out $(STUDY_OUT)/study
+		--epochs 10 --warmup-steps 100 --variants no-view-context,no-object-context,match --views "" \
+		--out $(STUDY_OUT)/study
 
 test: bootstrap
 	$(BIN)/ruff check .
