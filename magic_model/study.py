@@ -399,8 +399,8 @@ def format_study(result: dict[str, Any]) -> str:
 
 
 def plot_study(result: dict[str, Any], path: Path) -> None:
-    """Bars with error bars (mean +- std over seeds, val and test all) for the main variants, and accuracy
-    against the number of views for MAGiC and MATCH."""
+    """Bars with error bars (mean +- std over seeds, val and test all) for the main variants, and, where the
+    study ran fewer views, accuracy against the number of views for MAGiC and MATCH."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -411,7 +411,11 @@ def plot_study(result: dict[str, Any], path: Path) -> None:
     rows = result["variants"]
     main = [n for n, r in rows.items() if r["views"] is None]
     splits = [s for s in ("val", "test") if s in rows[REFERENCE]]
-    fig, (ax_bars, ax_views) = plt.subplots(1, 2, figsize=(13, 4.8), gridspec_kw={"width_ratios": [3, 2]})
+    if result["views"]:
+        fig, (ax_bars, ax_views) = plt.subplots(1, 2, figsize=(13, 4.8), gridspec_kw={"width_ratios": [3, 2]})
+        plot_views(ax_views, result, splits)
+    else:  # a study run with --views "": no fewer-views rows, so no panel of one point
+        fig, ax_bars = plt.subplots(figsize=(8.5, 4.8))
     width = 0.8 / len(splits)
     for i, split in enumerate(splits):
         means = [100 * (rows[n][split]["all"]["mean"] or math.nan) for n in main]
@@ -424,9 +428,14 @@ def plot_study(result: dict[str, Any], path: Path) -> None:
     ax_bars.set_ylim(45, min(100, max(highs) + 10))  # chance in view: bars cut higher would overstate gaps
     ax_bars.set(ylabel="accuracy (%)", title=f"ablations: mean \u00b1 std over {len(result['seeds'])} seeds")
     ax_bars.legend(loc="upper center", ncol=3)  # above the bars, not over one
-    views = result["views"]
+    ax_bars.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def plot_views(ax: Any, result: dict[str, Any], splits: list[str]) -> None:
+    """Accuracy against the number of views for MAGiC and MATCH (mean +- std over seeds), one line a split."""
+    rows, views = result["variants"], result["views"]
     every = result.get("n_views", 8)
-    ks = [*views, every]
     for colour, model in zip(("tab:blue", "tab:orange"), VIEWS_MODELS, strict=True):
         for split, style in zip(splits, ("-", "--"), strict=False):
             points = [(k, rows[f"{model}-{k}v"]) for k in views if f"{model}-{k}v" in rows]
@@ -434,16 +443,14 @@ def plot_study(result: dict[str, Any], path: Path) -> None:
             if not points:  # a study run with --variants leaving MATCH out
                 continue
             cells = [row[split]["all"] for _, row in points]
-            ax_views.errorbar([k for k, _ in points], [100 * (c["mean"] or math.nan) for c in cells],
-                              yerr=[100 * (c["std"] or 0) for c in cells], marker="o", capsize=3, color=colour,
-                              linestyle=style, label=f"{model} ({split})")
-    ax_views.set_xscale("log", base=2)
-    ax_views.set_xticks(ks, [*map(str, views), f"{every} (all)"])
-    ax_views.set(xlabel="views per object", ylabel="accuracy, all (%)", title="fewer views")
-    ax_views.legend()
-    for ax in (ax_bars, ax_views):
-        ax.grid(alpha=0.3)
-    save_figure(fig, path)
+            ax.errorbar([k for k, _ in points], [100 * (c["mean"] or math.nan) for c in cells],
+                        yerr=[100 * (c["std"] or 0) for c in cells], marker="o", capsize=3, color=colour,
+                        linestyle=style, label=f"{model} ({split})")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks([*views, every], [*map(str, views), f"{every} (all)"])
+    ax.set(xlabel="views per object", ylabel="accuracy, all (%)", title="fewer views")
+    ax.legend()
+    ax.grid(alpha=0.3)
 
 
 def plot_learning_curves(curves: dict[str, Any], path: Path) -> None:

@@ -85,8 +85,8 @@ def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path)
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["magic", "match"]
     assert set(result["views_curve"]) == {"magic", "match"} and result["views"] == []
     assert result["variants"]["match"]["val"]["all"]["vs_magic"] is not None
-    with Image.open(out / "study.png") as png:
-        assert png.size[0] > 800
+    with Image.open(out / "study.png") as png:  # the bars alone: --views "" leaves no fewer-views curve to draw
+        assert 800 < png.size[0] < 1000
 
     wrong = snare_feat(*common, "--variants", "magic,no-such-row")
     assert wrong.returncode != 0 and "--variants: no variant no-such-row" in wrong.stderr
