@@ -46,7 +46,7 @@ def figure_warmup(steps: int = 8) -> float:
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "2")))
     encoder = load_encoder(EncoderSpec(model=str(ROOT / "snare_features/configs/demo-clip.json"), pretrained="none",
                                        device="cpu"))
-    model = encoder.model.train()
+    model = encoder.model.train().to(memory_format=torch.channels_last)  # as the warm-up runs it
     side = json.loads((ROOT / "snare_features/configs/demo-clip.json").read_text())["vision_cfg"]["image_size"]
     images = torch.rand(64, 3, side, side)
     tokens = encoder.tokenizer([f"a small red thing with {i} legs" for i in range(32)])
@@ -54,7 +54,8 @@ def figure_warmup(steps: int = 8) -> float:
     rng = np.random.default_rng(0)
 
     def step() -> None:
-        image_features, text_features, scale = model(augment_views(images, rng), tokens)[:3]
+        batch = augment_views(images, rng).contiguous(memory_format=torch.channels_last)
+        image_features, text_features, scale = model(batch, tokens)[:3]
         loss = loss_fn(image_features.chunk(2)[0], text_features, scale)
         opt.zero_grad(set_to_none=True)
         loss.backward()
