@@ -16,7 +16,7 @@ demo: bootstrap
 # stand-in encoder (the demo pipeline, into its own folder), 5 seeds, and only the rows that test a claim
 # (MAGiC, - view context, - object context, MATCH; `--variants`/`--views` give the full table). 10 epochs: MAGiC's
 # validation plateaus from epoch 6 at this size. One process with 2 threads, not --cluster local:2: two 1-thread
-# workers took 1.5x longer per pair of runs on this 2-core machine (measured 2026-12-22).
+# workers took about 1.7x longer per pair of runs on this 2-core machine (measured 2026-12-22, docs/performance.md).
 STUDY_OUT := demo_out/study-800
 STUDY_DATA := $(STUDY_OUT)/benchmark/folds
 study: bootstrap

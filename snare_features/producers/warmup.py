@@ -149,7 +149,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     import open_clip
 
     encoder = load_encoder(EncoderSpec(model=cfg.model, pretrained="none", device="cpu"))
-    # channels-last: oneDNN's convolutions run about 20 % faster so on CPU (the demo's ResNet tower, batch 64)
+    # channels-last: a demo warm-up step took 131-171 ms against 198-235 contiguous, quiet (contention.py)
     model = encoder.model.train().to(memory_format=torch.channels_last)
     texts: list[str] = []
     kinds: list[str | None] = []
