@@ -73,7 +73,7 @@ def main() -> None:
     warnings.showwarning = _one_line_warning
     interrupts.install()
     try:
-        code = get_app()(args=expand_multi_values(sys.argv[1:]), standalone_mode=False)
+        code = get_app()(args=expand_multi_values(sys.argv[1:]), prog_name="snare-feat", standalone_mode=False)
     except typer.Exit as done:
         code = done.exit_code
     except (typer.Abort, KeyboardInterrupt):

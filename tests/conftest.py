@@ -182,6 +182,48 @@ def snare_feat(*args: str, cwd: Path | None = None, timeout: float = 300) -> sub
                           timeout=timeout, env=env)
 
 
+def snare_feat_here(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run the console script's entry point (`cli.app.main`, what `snare-feat` calls) in this process, as
+    `snare_feat` would run it: its exit code, stdout and stderr, with Python's warnings ignored. It skips the
+    2-5 s in which a new interpreter imports torch and open_clip, so the dozens of refusals a test checks cost
+    what the check costs. What only a process shows (signals, hangs, interpreter exit, the environment torch
+    loads with) stays with `snare_feat`; test_cli checks that the two give the same exit code and output."""
+    import contextlib
+    import io
+    import warnings
+
+    import torch
+
+    from cli import app
+    from snare_features import interrupts
+
+    saved = (sys.argv, dict(os.environ), signal.getsignal(signal.SIGINT), warnings.showwarning,
+             list(app._INTERRUPT_HINT), torch.get_num_threads())
+    out, err = io.StringIO(), io.StringIO()
+    code: object = 0
+    try:
+        with (contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings(),
+              contextlib.chdir(cwd or Path.cwd())):
+            warnings.simplefilter("ignore")  # as PYTHONWARNINGS=ignore does for `snare_feat`
+            torch.set_num_threads(1)  # as its OMP_NUM_THREADS=1 does
+            sys.argv = ["snare-feat", *map(str, args)]
+            try:
+                app.main()
+            except SystemExit as done:
+                code = done.code
+    finally:
+        sys.argv, showwarning = saved[0], saved[3]
+        os.environ.clear()
+        os.environ.update(saved[1])
+        signal.signal(signal.SIGINT, saved[2])
+        warnings.showwarning = showwarning
+        app._INTERRUPT_HINT[:] = saved[4]
+        torch.set_num_threads(saved[5])
+        interrupts._received = False
+    returncode = code if isinstance(code, int) else (0 if code is None else 1)
+    return subprocess.CompletedProcess(["snare-feat", *map(str, args)], returncode, out.getvalue(), err.getvalue())
+
+
 def one_line_error(result: subprocess.CompletedProcess, *needles: str) -> str:
     """A failure as the brief wants it: non-zero exit, no traceback, and one `error:` line (progress bars may
     come before it) that names the problem."""

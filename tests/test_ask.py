@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_CONFIG, one_line_error, snare_feat
+from conftest import TINY_CONFIG, one_line_error, snare_feat, snare_feat_here
 from PIL import Image
 
 from magic_model import Grounder
@@ -156,7 +156,7 @@ def test_cli_ask_json_equals_eval_and_show_draws_the_answer(runs, entries, tiny_
             shutil.copy(view, folder / view.name)
         folders.append(folder)
     png = tmp_path / "choice.png"
-    result = snare_feat("ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object",
+    result = snare_feat_here("ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object",
                         f"{folders[1]}/*.png", "--json", "--show", png, "--device", "cpu")
     assert result.returncode == 0, result.stderr
     answer = json.loads(result.stdout)  # --json: the JSON line and nothing else on stdout
@@ -164,7 +164,7 @@ def test_cli_ask_json_equals_eval_and_show_draws_the_answer(runs, entries, tiny_
     assert answer["run"] == str(runs["magic"]) and answer["encoder_key"] == tiny_store.key
     np.testing.assert_allclose(answer["probabilities"], want[1].numpy(), rtol=0, atol=TOL)
     assert answer["choice"] == int(want[1].argmax())
-    human = snare_feat("ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object",
+    human = snare_feat_here("ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object",
                        f"{folders[1]}/*.png", "--device", "cpu")
     assert f"choice: {answer['choice']}" in human.stdout
     with Image.open(png) as img:
@@ -331,12 +331,12 @@ def test_cli_store_cache_and_nothing_written_without_it(runs, tiny_store, tmp_pa
         return {str(p): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))}
 
     before = tree(tiny_store.store_path), tree(runs["match"])
-    plain = snare_feat(*args)
+    plain = snare_feat_here(*args)
     assert plain.returncode == 0, plain.stderr
     assert (tree(tiny_store.store_path), tree(runs["match"])) == before
     store = tmp_path / "photos.zarr"
-    first = json.loads(snare_feat(*args, "--store", store).stdout.splitlines()[-1])
-    second = json.loads(snare_feat(*args, "--store", store).stdout.splitlines()[-1])
+    first = json.loads(snare_feat_here(*args, "--store", store).stdout.splitlines()[-1])
+    second = json.loads(snare_feat_here(*args, "--store", store).stdout.splitlines()[-1])
     assert (first["encoded"], first["cached"], second["encoded"], second["cached"]) == (8, 0, 0, 8)
     assert second["probabilities"] == first["probabilities"] == json.loads(plain.stdout.splitlines()[-1])[
         "probabilities"]
@@ -370,7 +370,7 @@ def test_bad_input_is_one_line_and_writes_nothing(runs, tiny_store, tmp_path: Pa
         ((runs["magic"], "  ", "--object", good[0], "--object", good[1]), ("sentence is empty",)),
     ]
     for args, needles in cases:
-        one_line_error(snare_feat("ask", *args, "--store", cache, "--show", png, "--device", "cpu"), *needles)
+        one_line_error(snare_feat_here("ask", *args, "--store", cache, "--show", png, "--device", "cpu"), *needles)
         assert not cache.exists() and not png.exists()
 
 
@@ -409,7 +409,7 @@ def test_photo_resized_past_the_pixel_limit_is_refused_before_decoding(runs, tin
         with pytest.raises(BadInputError, match=r"image is 4000x1, which the encoder's preprocess resizes to "
                                                 r"256000x64 = 16,384,000 pixels, over the limit of 100,000"):
             grounder.which("the red one", [[good], [photo]])
-    one_line_error(snare_feat("ask", runs["zero-shot"], "the red one", "--object", good, "--object", long,
+    one_line_error(snare_feat_here("ask", runs["zero-shot"], "the red one", "--object", good, "--object", long,
                               "--max-pixels", "100000", "--device", "cpu"), str(long), "256000x64")
 
 
@@ -424,7 +424,7 @@ def test_sentence_with_a_nul_or_a_lone_surrogate_is_refused(runs, tiny_store) ->
         grounder.which("the red one\x00", [[photos[0]], [photos[1]]])
     with pytest.raises(BadInputError, match=r"question 1: the sentence 'the r\\udce9d one' holds U\+DCE9"):
         grounder.which_many([("the red one", [[photos[0]], [photos[1]]]), ("the r\udce9d one", [photos, photos])])
-    one_line_error(snare_feat("ask", runs["zero-shot"], "the r\udce9d one", "--object", photos[0], "--object",
+    one_line_error(snare_feat_here("ask", runs["zero-shot"], "the r\udce9d one", "--object", photos[0], "--object",
                               photos[1], "--device", "cpu"), "U+DCE9", "not encodable as UTF-8")
 
 
@@ -464,7 +464,7 @@ def test_a_run_config_edited_to_name_another_group_is_refused(runs, tiny_store, 
                     config={**info["config"], "store": str(store), "encoder": other})
     shots = tiny_store.screenshots
     ids = sorted(p.name for p in shots.iterdir())[:2]
-    one_line_error(snare_feat("ask", run, "the red one", "--object", shots / ids[0], "--object", shots / ids[1],
+    one_line_error(snare_feat_here("ask", run, "the red one", "--object", shots / ids[0], "--object", shots / ids[1],
                               "--device", "cpu"),
                    f"{run / 'best.pt'}: trained on encoder group {tiny_store.key}, but {run / 'config.json'} names "
                    f"{other}")
@@ -476,7 +476,7 @@ def test_show_into_a_folder_is_refused_naming_it(runs, tiny_store, tmp_path: Pat
     ids = sorted(p.name for p in shots.iterdir())[:2]
     folder = tmp_path / "pictures"
     folder.mkdir()
-    message = one_line_error(snare_feat("ask", runs["zero-shot"], "the red one", "--object", shots / ids[0],
+    message = one_line_error(snare_feat_here("ask", runs["zero-shot"], "the red one", "--object", shots / ids[0],
                                         "--object", shots / ids[1], "--show", folder, "--device", "cpu"),
                              f"{folder}: is a folder; the picture is one file")
     assert ".tmp-" not in message and not list(folder.iterdir())
@@ -528,20 +528,20 @@ def test_ask_on_a_screenshot_folder_uses_the_runs_views_and_names_them(runs, ent
     assert len(object_photos(folders[0])) == 14
     args = ["ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object", folders[1],
             "--device", "cpu"]
-    result = snare_feat(*args, "--json")
+    result = snare_feat_here(*args, "--json")
     assert result.returncode == 0, result.stderr
     answer = json.loads(result.stdout)
     assert answer["views"] == [8, 8]
     assert answer["photos"] == [[str(p) for p in views_of(tiny_store, o)] for o in pairs[1]["objects"]]
     np.testing.assert_allclose(answer["probabilities"], want[1].numpy(), rtol=0, atol=TOL)
-    human = snare_feat(*args)
+    human = snare_feat_here(*args)
     assert human.returncode == 0 and human.stdout.count("(8 photos: views 6-13)") == 2, human.stdout
-    every = json.loads(snare_feat(*args, "--views", "all", "--json").stdout)
+    every = json.loads(snare_feat_here(*args, "--views", "all", "--json").stdout)
     assert every["views"] == [14, 14] and len(every["photos"][0]) == 14
-    two = json.loads(snare_feat(*args, "--views", "0,13", "--json").stdout)
+    two = json.loads(snare_feat_here(*args, "--views", "0,13", "--json").stdout)
     assert [[Path(p).name for p in photos] for photos in two["photos"]] == [
         [f"{o}-0.png", f"{o}-13.png"] for o in pairs[1]["objects"]]
-    one_line_error(snare_feat(*args, "--views", "12-15"), "object 0: no photo of view(s) 14, 15")
+    one_line_error(snare_feat_here(*args, "--views", "12-15"), "object 0: no photo of view(s) 14, 15")
     grounder = Grounder.load(runs["magic"], device="cpu")  # the API: the same default, photos named in the answer
     assert grounder.which(pairs[1]["annotation"], [object_photos(f) for f in folders]).views == [8, 8]
     arrays = [[np.asarray(Image.open(p)) for p in object_photos(f)] for f in folders]  # not named by view: all
@@ -554,12 +554,12 @@ def test_info_counts_photos_cached_by_ask_apart_from_benchmark_objects(runs, tin
     """`ask --store` rows (ids photo-<hash>) were counted by `info` as the group's benchmark objects."""
     ids = sorted(p.name for p in tiny_store.screenshots.iterdir())[:2]
     store = tmp_path / "photos.zarr"
-    asked = snare_feat("ask", runs["match"], "the small one", "--object", tiny_store.screenshots / ids[0], "--object",
-                       tiny_store.screenshots / ids[1], "--store", store, "--device", "cpu", "--json")
+    asked = snare_feat_here("ask", runs["match"], "the small one", "--object", tiny_store.screenshots / ids[0],
+                            "--object", tiny_store.screenshots / ids[1], "--store", store, "--device", "cpu", "--json")
     assert asked.returncode == 0, asked.stderr
-    (group,) = json.loads(snare_feat("info", "--store", store, "--json").stdout)
+    (group,) = json.loads(snare_feat_here("info", "--store", store, "--json").stdout)
     assert (group["n_objects"], group["n_photos"]) == (0, 16)
-    assert "16 photos cached by `ask --store`" in snare_feat("info", "--store", store).stdout
-    (own,) = json.loads(snare_feat("info", "--store", tiny_store.store_path, "--json").stdout)
+    assert "16 photos cached by `ask --store`" in snare_feat_here("info", "--store", store).stdout
+    (own,) = json.loads(snare_feat_here("info", "--store", tiny_store.store_path, "--json").stdout)
     assert own["n_photos"] == 0 and own["n_objects"] == len(FeatureStore(tiny_store.store_path).group(
         tiny_store.key).rows("object"))

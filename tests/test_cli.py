@@ -2,7 +2,17 @@
 
 from __future__ import annotations
 
-from conftest import snare_feat
+from conftest import snare_feat, snare_feat_here
+
+
+def test_the_entry_point_run_in_process_gives_what_the_console_script_gives(tiny_store, tmp_path) -> None:
+    """`snare_feat_here`, which most refusal tests use, against the installed script: exit codes 0, 1 and 2."""
+    cases = [("info", "--store", tiny_store.store_path), ("info", "--store", tmp_path / "none.zarr"),
+             ("eval", tmp_path), ("eval", tmp_path, "--split", "test")]
+    for args in cases:
+        real, here = snare_feat(*args), snare_feat_here(*args)
+        assert (here.returncode, here.stdout, here.stderr) == (real.returncode, real.stdout, real.stderr), args
+    assert [snare_feat_here(*args).returncode for args in cases] == [0, 1, 1, 2]
 
 
 def test_help_shows_the_defaults() -> None:
@@ -26,11 +36,11 @@ def test_after_a_demo_the_default_store_points_at_the_demos(tiny_store, tmp_path
 
     from conftest import one_line_error
 
-    one_line_error(snare_feat("info", cwd=tmp_path), "cache/features.zarr: no feature store here",
+    one_line_error(snare_feat_here("info", cwd=tmp_path), "cache/features.zarr: no feature store here",
                    "run `snare-feat extract")
     shutil.copytree(tiny_store.store_path, tmp_path / "demo_out" / "features.zarr")
     for command in ("info", "verify"):
-        one_line_error(snare_feat(command, cwd=tmp_path), "cache/features.zarr: no feature store here",
+        one_line_error(snare_feat_here(command, cwd=tmp_path), "cache/features.zarr: no feature store here",
                        "--store demo_out/features.zarr")
     assert snare_feat("info", "--store", "demo_out/features.zarr", cwd=tmp_path).returncode == 0
 
@@ -65,21 +75,21 @@ def test_study_warns_about_views_that_no_chosen_variant_uses(tiny_store, tmp_pat
     match-2v): --help names them, and a --views value none of the chosen variants uses is warned about."""
     import json
 
-    text = " ".join(snare_feat("study", "--help").stdout.split())
+    text = " ".join(snare_feat_here("study", "--help").stdout.split())
     assert "magic-Kv, match-Kv" in text and "magic-2v" in text
     args = ["study", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
             "--seeds", "0-0", "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--json"]
-    result = snare_feat(*args, "--variants", "magic", "--views", "2,4", "--out", tmp_path / "study")
+    result = snare_feat_here(*args, "--variants", "magic", "--views", "2,4", "--out", tmp_path / "study")
     assert result.returncode == 0, result.stderr
     assert [line for line in result.stderr.splitlines() if line.startswith("warning:")] == [
         "warning: --views 2,4: none of the --variants trains with them; add magic-2v, match-2v, magic-4v, match-4v "
         "to --variants for those rows"]
     assert set(json.loads(result.stdout)["variants"]) == {"magic"}
-    kept = snare_feat(*args, "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
+    kept = snare_feat_here(*args, "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
     assert kept.returncode == 0 and "warning:" not in kept.stderr, kept.stderr
     assert set(json.loads(kept.stdout)["variants"]) == {"magic", "magic-2v"}
     # the table of one seed: "+- 0.0" claimed a spread that one run cannot have (the runs are re-read, not trained)
-    table = snare_feat(*args[:-1], "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
+    table = snare_feat_here(*args[:-1], "--variants", "magic,magic-2v", "--views", "2", "--out", tmp_path / "study")
     assert table.returncode == 0 and "(1 run)" in table.stdout and "+- 0.0" not in table.stdout, table.stdout
 
 
@@ -99,7 +109,7 @@ def test_eval_split_test_points_at_the_labelled_test_file(tmp_path) -> None:
 
 
 def test_a_one_seed_sweep_says_one_run_instead_of_a_std_of_zero(tiny_store, tmp_path) -> None:
-    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+    result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
                         tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu",
                         "--seeds", "0-0", "--out", tmp_path / "sweep", "--no-progress")
     assert result.returncode == 0, result.stderr
@@ -112,7 +122,7 @@ def test_train_json_keeps_stdout_for_the_result_and_epochs_in_percent(tiny_store
     fractions (val all 0.530) where the summary prints percent: it goes to stderr, in percent."""
     import json
 
-    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+    result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
                         tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--out",
                         tmp_path / "run", "--json")
     assert result.returncode == 0, result.stderr

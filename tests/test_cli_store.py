@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from conftest import TINY_CONFIG, make_screenshots, one_line_error, snare_feat, tiny_spec
+from conftest import TINY_CONFIG, make_screenshots, one_line_error, snare_feat, snare_feat_here, tiny_spec
 from typer.testing import CliRunner
 
 from cli.app import expand_multi_values, get_app
@@ -47,7 +47,7 @@ def test_verify_finding_nan_rows_or_no_store_exits_1(tmp_path: Path) -> None:
 def test_usage_and_input_errors_of_extract_and_info_exit_non_zero(tmp_path: Path) -> None:
     assert snare_feat("extract", "--bogus").returncode == 2
     assert snare_feat("extract", "--precision", "fp8").returncode == 2
-    one_line_error(snare_feat("extract", "--store", tmp_path / "s.zarr"), "nothing to encode")
+    one_line_error(snare_feat_here("extract", "--store", tmp_path / "s.zarr"), "nothing to encode")
     assert snare_feat("info", "--store", tmp_path / "none.zarr").returncode == 1
 
 

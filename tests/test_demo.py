@@ -101,12 +101,12 @@ def test_the_demo_never_removes_a_run_it_did_not_make(tiny_store, tmp_path, one_
 
 
 def test_demo_into_a_folder_that_is_not_ours_is_refused(tmp_path):
-    from conftest import one_line_error, snare_feat
+    from conftest import one_line_error, snare_feat_here
 
     theirs = tmp_path / "theirs"
     theirs.mkdir()
     (theirs / "report.json").write_text("a user's file")
-    one_line_error(snare_feat("demo", "--out", theirs), f"{theirs}: not empty and not made by snare-feat")
+    one_line_error(snare_feat_here("demo", "--out", theirs), f"{theirs}: not empty and not made by snare-feat")
     assert [p.name for p in theirs.iterdir()] == ["report.json"]
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import snare_feat
+from conftest import snare_feat, snare_feat_here
 
 from magic_model.config import TrainConfig
 from magic_model.device import resolve_device, resolve_precision
@@ -173,12 +173,12 @@ def test_extract_with_auto_precision_records_the_concrete_one_and_keys_the_same_
     store = tmp_path / "s.zarr"
     args = ["extract", "--screenshots", tiny_store.screenshots, "--annotations", few, "--store", store,
             "--model", TINY_CONFIG, "--pretrained", "none", "--device", "cpu", "--json"]
-    first = snare_feat(*args, "--precision", "auto")
+    first = snare_feat_here(*args, "--precision", "auto")
     assert first.returncode == 0, first.stderr
     key = json.loads(first.stdout.splitlines()[-1])["encoder_key"]
     assert FeatureStore(store).group(key).attrs["precision"] == concrete
     for again in ([], ["--precision", concrete]):
-        result = snare_feat(*args, *again)
+        result = snare_feat_here(*args, *again)
         assert result.returncode == 0, result.stderr
         info = json.loads(result.stdout.splitlines()[-1])
         assert info["encoder_key"] == key and info["objects_encoded"] == 0 and info["objects_skipped"] > 0
@@ -197,7 +197,7 @@ def test_a_run_with_auto_precision_records_the_concrete_one_and_resumes_with_aut
     info = json.loads((run / "config.json").read_text())
     assert info["config"]["precision"] == concrete and info["sessions"][0]["precision"] == concrete
     check_same_options(run, config(tiny_store, run, device="cpu", precision="auto"))
-    result = snare_feat("train", "--resume", run, "--precision", "auto", "--no-progress", "--json")
+    result = snare_feat_here("train", "--resume", run, "--precision", "auto", "--no-progress", "--json")
     assert result.returncode == 0, result.stderr
     info = json.loads((run / "config.json").read_text())
     assert info["config"]["precision"] == concrete and [s["precision"] for s in info["sessions"]] == [concrete] * 2

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_screenshots, one_line_error, snare_feat, tiny_spec
+from conftest import make_screenshots, one_line_error, snare_feat, snare_feat_here, tiny_spec
 
 from snare_features.errors import BadInputError
 from snare_features.extract import ExtractConfig, run_extract
@@ -149,11 +149,11 @@ def test_npy_export_refuses_what_it_must_not_write(store: Store, tmp_path: Path)
     full = tmp_path / "full"
     full.mkdir()
     (full / "notes.txt").write_text("mine")
-    one_line_error(snare_feat("export", "--store", store.path, "--format", "npy", "--out", full, "--partial"),
+    one_line_error(snare_feat_here("export", "--store", store.path, "--format", "npy", "--out", full, "--partial"),
                    str(full), "not empty")
     assert [p.name for p in full.iterdir()] == ["notes.txt"] and (full / "notes.txt").read_text() == "mine"
     out = tmp_path / "emb"
-    one_line_error(snare_feat("export", "--store", store.path, "--format", "npy", "--out", out), "incomplete",
+    one_line_error(snare_feat_here("export", "--store", store.path, "--format", "npy", "--out", out), "incomplete",
                    "--partial")  # an interrupted extract left units unfinished
     assert not out.exists()
     empty = tmp_path / "empty"
@@ -204,7 +204,7 @@ def test_export_format_and_npy_options_are_checked_when_parsed(store: Store, tmp
     out = tmp_path / "x"
     result = snare_feat("export", "--store", store.path, "--format", "parquet", "--out", out)
     assert result.returncode == 2 and "'parquet' is not one of" in result.stderr and "'npy'" in result.stderr
-    one_line_error(snare_feat("export", "--store", store.path, "--format", "h5", "--out", out, "--rows-per-shard",
+    one_line_error(snare_feat_here("export", "--store", store.path, "--format", "h5", "--out", out, "--rows-per-shard",
                               "3"), "--rows-per-shard", "--format npy")
     result = snare_feat("export", "--store", store.path, "--format", "npy", "--out", out, "--rows-per-shard", "0")
     assert result.returncode == 2 and "--rows-per-shard" in result.stderr

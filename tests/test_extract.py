@@ -25,6 +25,7 @@ from conftest import (
     make_screenshots,
     one_line_error,
     snare_feat,
+    snare_feat_here,
     tiny_spec,
     unit_markers,
 )
@@ -182,7 +183,7 @@ def test_view_resized_past_the_pixel_limit_is_one_line_or_skipped_as_bad(tmp_pat
     store = tmp_path / "cli.zarr"
     args = ("extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--store", store,
             "--model", TINY_CONFIG, "--pretrained", "none", "--workers", "0", "--max-pixels", "100000")
-    one_line_error(snare_feat(*args), f"{long}: image is 4000x1", "256000x64", "--max-pixels")
+    one_line_error(snare_feat_here(*args), f"{long}: image is 4000x1", "256000x64", "--max-pixels")
     skipped = snare_feat(*args, "--skip-bad")
     assert skipped.returncode == 0, skipped.stderr
     assert set(FeatureStore(store).group().bad()) == {IDS[3]}
@@ -205,7 +206,7 @@ def test_text_a_store_cannot_keep_is_refused_before_anything_is_written(tmp_path
     after = {p.relative_to(tmp_path): p.read_bytes() for p in sorted((tmp_path / "s.zarr").rglob("*")) if p.is_file()}
     assert after == before
     assert verify_store(FeatureStore(cfg.store)) == []
-    one_line_error(snare_feat("extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0],
+    one_line_error(snare_feat_here("extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0],
                               "--store", cfg.store, "--model", TINY_CONFIG, "--pretrained", "none"), "entry 23")
 
 
@@ -444,19 +445,19 @@ def test_three_object_entries_are_refused_by_extract_as_by_train(tmp_path: Path)
     make_screenshots(tmp_path / "shots", IDS[:3])
     ann = tmp_path / "ann.json"
     ann.write_text(json.dumps([{"annotation": "the third", "objects": IDS[:3], "ans": 2, "visual": True}]))
-    one_line_error(snare_feat("extract", "--screenshots", tmp_path / "shots", "--annotations", ann, "--store",
+    one_line_error(snare_feat_here("extract", "--screenshots", tmp_path / "shots", "--annotations", ann, "--store",
                               tmp_path / "s.zarr", *TINY), str(ann), "entry 0", "lists 3 objects")
     assert not (tmp_path / "s.zarr").exists()
 
 
 def test_bad_views_leave_no_empty_group(tmp_path: Path) -> None:
     make_screenshots(tmp_path / "shots", IDS[:3])
-    one_line_error(snare_feat("extract", "--screenshots", tmp_path / "shots", "--views", "99", "--store",
+    one_line_error(snare_feat_here("extract", "--screenshots", tmp_path / "shots", "--views", "99", "--store",
                               tmp_path / "s.zarr", *TINY), "--views", "0..13")
     folder = tmp_path / "folder"
     for object_id in IDS[:3]:
         shutil.copytree(tmp_path / "shots" / object_id, folder / object_id)
-    one_line_error(snare_feat("extract", "--views-dir", folder, "--views", "20", "--store", tmp_path / "s.zarr",
+    one_line_error(snare_feat_here("extract", "--views-dir", folder, "--views", "20", "--store", tmp_path / "s.zarr",
                               *TINY), "view 20 was asked for")
     assert not (tmp_path / "s.zarr").exists() or FeatureStore(tmp_path / "s.zarr").keys() == []
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import one_line_error, snare_feat
+from conftest import one_line_error, snare_feat, snare_feat_here
 from PIL import Image, ImageDraw
 
 from snare_features.encoders import EncoderSpec
@@ -155,7 +155,7 @@ def test_a_float16_overflow_names_the_key_leaves_no_group_and_float32_imports_it
     data[f"{ids[37]}-8"] = [0.5] * 3 + [1e5] + [0.5] * (DIM - 4)  # an object of a later unit
     path.write_bytes(gzip.compress(json.dumps(data).encode()))
     store = tmp_path / "s.zarr"
-    one_line_error(snare_feat("import-legacy", "--frames", path, "--store", store), path.name, f"{ids[37]}-8",
+    one_line_error(snare_feat_here("import-legacy", "--frames", path, "--store", store), path.name, f"{ids[37]}-8",
                    "overflows float16", "--dtype float32")
     assert not store.exists() or FeatureStore(store).keys() == []  # nothing half written
     lang = tmp_path / "lang.json.gz"
@@ -313,10 +313,10 @@ def test_export_of_a_group_being_written_or_incomplete_is_refused_or_marked(tmp_
     key = store.keys()[0]
     out = tmp_path / "f.h5"
     with store.lock(key):  # a live writer (this process) holds the group, as extract does while it writes
-        one_line_error(snare_feat("export", "--store", cfg.store, "--out", out), "being written by pid")
+        one_line_error(snare_feat_here("export", "--store", cfg.store, "--out", out), "being written by pid")
     assert not out.exists()
     next(Path(cfg.store).glob("_units/*/object/0000003.json")).unlink()  # an interrupted run's unit
-    one_line_error(snare_feat("export", "--store", cfg.store, "--out", out), "incomplete", "--partial")
+    one_line_error(snare_feat_here("export", "--store", cfg.store, "--out", out), "incomplete", "--partial")
     assert not out.exists()
     result = snare_feat("export", "--store", cfg.store, "--out", out, "--partial")
     assert result.returncode == 0, result.stderr

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SNARE_FEAT, one_line_error, snare_feat
+from conftest import SNARE_FEAT, one_line_error, snare_feat, snare_feat_here
 
 from magic_model.rundir import CHECKPOINT_FORMAT, read_metrics
 from magic_model.train import resume
@@ -47,7 +47,7 @@ def test_a_checkpoint_that_would_run_code_is_refused(trained_run, tmp_path: Path
     state = torch.load(run / name, weights_only=True)
     torch.save({**state, "model": RunsCode(marker)}, run / name)
     args = ["eval", run] if command == "eval" else ["train", "--resume", run, "--no-progress"]
-    one_line_error(snare_feat(*args), f"{run / name}", "refused", "could run code")
+    one_line_error(snare_feat_here(*args), f"{run / name}", "refused", "could run code")
     assert not marker.exists()
 
 
@@ -70,8 +70,8 @@ def test_a_second_writer_of_a_run_directory_is_refused_and_a_dead_ones_lock_take
     while not read_metrics(run) and first.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     assert first.poll() is None, "the first run ended before the test could race it"
-    one_line_error(snare_feat("train", "--resume", run, "--no-progress"), str(run), f"pid {first.pid}")
-    one_line_error(snare_feat(*args, "--out", run), str(run), f"pid {first.pid}")
+    one_line_error(snare_feat_here("train", "--resume", run, "--no-progress"), str(run), f"pid {first.pid}")
+    one_line_error(snare_feat_here(*args, "--out", run), str(run), f"pid {first.pid}")
     first.send_signal(signal.SIGKILL)
     first.wait()
     target = len(read_metrics(run)) + 1
@@ -88,15 +88,16 @@ def test_a_replaced_or_junk_config_json_is_a_one_line_error_naming_the_file(trai
     info = json.loads((run / "config.json").read_text())
     match = {**info["config"], "model": "match", "options": {}}  # another run's config.json copied over
     (run / "config.json").write_text(json.dumps({**info, "config": match}))
-    one_line_error(snare_feat("train", "--resume", run, "--no-progress"), "last.pt", "do not fit")
-    one_line_error(snare_feat("eval", run), "best.pt", "do not fit")
+    one_line_error(snare_feat_here("train", "--resume", run, "--no-progress"), "last.pt", "do not fit")
+    one_line_error(snare_feat_here("eval", run), "best.pt", "do not fit")
     (run / "config.json").write_text(json.dumps({**info, "dims": {**info["dims"], "image_dim": 48}}))
-    one_line_error(snare_feat("train", "--resume", run, "--no-progress"), "config.json", "was config.json replaced")
-    one_line_error(snare_feat("eval", run), "best.pt", "do not fit")
+    one_line_error(snare_feat_here("train", "--resume", run, "--no-progress"), "config.json",
+                   "was config.json replaced")
+    one_line_error(snare_feat_here("eval", run), "best.pt", "do not fit")
     (run / "config.json").write_text("[" * 100_000 + "]" * 100_000)
-    one_line_error(snare_feat("eval", run), "config.json", "nested too deeply")
+    one_line_error(snare_feat_here("eval", run), "config.json", "nested too deeply")
     (run / "config.json").write_text(json.dumps({"config": {"lr": "fast"}, "dims": info["dims"]}))
-    one_line_error(snare_feat("eval", run), "config.json", "lr")
+    one_line_error(snare_feat_here("eval", run), "config.json", "lr")
 
 
 def test_resume_removes_checkpoint_temp_files_of_a_killed_run(trained_run, tmp_path: Path) -> None:

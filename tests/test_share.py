@@ -27,6 +27,7 @@ from conftest import (
     make_screenshots,
     one_line_error,
     snare_feat,
+    snare_feat_here,
     tiny_spec,
     unit_markers,
 )
@@ -129,14 +130,14 @@ def test_export_zarr_and_netcdf_are_the_view(tmp_path: Path) -> None:
     run_extract(cfg)
     view = open_dataset(cfg.store)
     for fmt, out in (("zarr", tmp_path / "out.zarr"), ("netcdf", tmp_path / "out.nc")):
-        result = snare_feat("export", "--store", cfg.store, "--format", fmt, "--out", out)
+        result = snare_feat_here("export", "--store", cfg.store, "--format", fmt, "--out", out)
         assert result.returncode == 0, result.stderr
         got = (xr.open_zarr(out) if fmt == "zarr" else xr.open_dataset(out, engine="h5netcdf")).load()
         assert got.object_id.values.tolist() == view.object_id.values.tolist()
         np.testing.assert_array_equal(got.image.values, view.image.values)
         np.testing.assert_array_equal(got.text_tokens.values, view.text_tokens.values)
         assert got.attrs["encoder_key"] == view.attrs["encoder_key"] and got.view.values.tolist() == list(range(6, 14))
-    one_line_error(snare_feat("export", "--store", cfg.store, "--format", "zarr", "--out", tmp_path / "out.zarr"),
+    one_line_error(snare_feat_here("export", "--store", cfg.store, "--format", "zarr", "--out", tmp_path / "out.zarr"),
                    "out.zarr", "exists")
 
 
@@ -285,7 +286,7 @@ def test_encoder_record_resolves_from_another_directory_and_refuses_a_wrong_file
     make_screenshots(work / "shots", IDS[:12])
     annotations(work / "a.json", IDS[:6])
     common = ["--model", "cfg/tiny-clip.json", "--pretrained", "weights/w.pt", "--workers", "0", "--dtype", "float32"]
-    result = snare_feat("extract", "--screenshots", "shots", "--annotations", "a.json", "--store", "s.zarr",
+    result = snare_feat_here("extract", "--screenshots", "shots", "--annotations", "a.json", "--store", "s.zarr",
                         *common, "--json", cwd=work)
     assert result.returncode == 0, result.stderr
     key = json.loads(result.stdout.splitlines()[-1])["encoder_key"]
@@ -316,10 +317,10 @@ def test_encoder_record_resolves_from_another_directory_and_refuses_a_wrong_file
     annotations(tmp_path / "more.json", IDS[5:12], 5)
     args = ["extract", "--encoder", key, "--annotations", tmp_path / "more.json", "--screenshots", work / "shots",
             "--store", store, "--workers", "0"]
-    one_line_error(snare_feat(*args, cwd=elsewhere), "weights/w.pt", sha, "--pretrained")
-    one_line_error(snare_feat(*args, "--views", "0-3", cwd=elsewhere), "--views 0-3", "6-13", "--encoder")
-    one_line_error(snare_feat(*args, "--pretrained", tmp_path / "other.pt", cwd=elsewhere), "other.pt", sha)
-    result = snare_feat(*args, "--pretrained", tmp_path / "moved.pt", "--json", cwd=elsewhere)
+    one_line_error(snare_feat_here(*args, cwd=elsewhere), "weights/w.pt", sha, "--pretrained")
+    one_line_error(snare_feat_here(*args, "--views", "0-3", cwd=elsewhere), "--views 0-3", "6-13", "--encoder")
+    one_line_error(snare_feat_here(*args, "--pretrained", tmp_path / "other.pt", cwd=elsewhere), "other.pt", sha)
+    result = snare_feat_here(*args, "--pretrained", tmp_path / "moved.pt", "--json", cwd=elsewhere)
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout.splitlines()[-1])
     assert summary["encoder_key"] == key and summary["objects_encoded"] == 6 and summary["texts_encoded"] == 6
@@ -369,7 +370,7 @@ def test_copy_killed_mid_way_resumes_by_unit_and_verifies(tmp_path: Path) -> Non
     assert again[0]["object_units_copied"] == 0 and again[0]["text_units_copied"] == 0  # nothing left to copy
 
     run_extract(config(tmp_path, IDS[:24], store="other.zarr"))  # the same group, written there by its own run
-    one_line_error(snare_feat("copy", src, tmp_path / "other.zarr"), "other.zarr", "unit 0 holds other rows")
+    one_line_error(snare_feat_here("copy", src, tmp_path / "other.zarr"), "other.zarr", "unit 0 holds other rows")
 
 
 def test_rm_is_refused_under_a_lock_then_removes_the_group(tmp_path: Path) -> None:
@@ -379,8 +380,8 @@ def test_rm_is_refused_under_a_lock_then_removes_the_group(tmp_path: Path) -> No
     store = FeatureStore(cfg.store, writable=True)
     key, other = store.keys()[0], store.keys()[1]
     with store.lock(key):  # a live writer (this process) holds the group
-        one_line_error(snare_feat("rm", "--encoder", key, "--store", cfg.store), key, "being written by pid")
-    one_line_error(snare_feat("rm", "--encoder", "nope", "--store", cfg.store), "no encoder group 'nope'")
+        one_line_error(snare_feat_here("rm", "--encoder", key, "--store", cfg.store), key, "being written by pid")
+    one_line_error(snare_feat_here("rm", "--encoder", "nope", "--store", cfg.store), "no encoder group 'nope'")
     result = snare_feat("rm", "--encoder", key, "--store", cfg.store)
     assert result.returncode == 0, result.stderr
     reader = FeatureStore(cfg.store)
@@ -457,10 +458,10 @@ def test_copy_verify_and_export_refuse_a_finished_unit_with_a_missing_or_damaged
     named = f"{key}: text_tokens: text unit 0: chunk {key}/text_tokens/c/0/0/0"
     result = snare_feat("verify", "--store", src)
     assert result.returncode == 1 and named in result.stdout, result.stdout
-    one_line_error(snare_feat("copy", src, dst), named)
+    one_line_error(snare_feat_here("copy", src, dst), named)
     assert not markers(dst, "text")  # the destination's unit is not marked finished with the hole in it
     for fmt, out in (("h5", "f.h5"), ("zarr", "f.zarr"), ("netcdf", "f.nc")):
-        one_line_error(snare_feat("export", "--store", src, "--format", fmt, "--out", tmp_path / out), named)
+        one_line_error(snare_feat_here("export", "--store", src, "--format", fmt, "--out", tmp_path / out), named)
         assert not (tmp_path / out).exists()
 
 
@@ -521,10 +522,10 @@ def check_half_removed(tmp_path: Path, store: Path, key: str, other: str, cfg: E
     assert info.returncode == 0 and [g["key"] for g in json.loads(info.stdout)] == [other], info.stderr
     verify = snare_feat("verify", "--store", store)
     assert verify.returncode == 1 and f"group {key} is half removed" in verify.stdout and finish in verify.stdout
-    one_line_error(snare_feat("export", "--store", store, "--encoder", key, "--out", tmp_path / "x.h5"), finish)
+    one_line_error(snare_feat_here("export", "--store", store, "--encoder", key, "--out", tmp_path / "x.h5"), finish)
     args = ["--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--model", TINY_CONFIG,
             "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--store", store]
-    one_line_error(snare_feat("extract", *args), "half removed", finish)
+    one_line_error(snare_feat_here("extract", *args), "half removed", finish)
     result = snare_feat("rm", "--encoder", key, "--store", store)
     assert result.returncode == 0, result.stderr
     assert FeatureStore(store).keys() == [other] and verify_store(FeatureStore(store)) == []
@@ -550,8 +551,8 @@ def test_copy_holds_the_source_lock_so_extract_force_and_rm_wait_for_it(tmp_path
         assert proc.poll() is None, proc.communicate()
         extract = ["extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--model",
                    TINY_CONFIG, "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--store", src]
-        one_line_error(snare_feat(*extract, "--force"), key, f"being written by pid {proc.pid}")
-        one_line_error(snare_feat("rm", "--encoder", key, "--store", src), key, f"being written by pid {proc.pid}")
+        one_line_error(snare_feat_here(*extract, "--force"), key, f"being written by pid {proc.pid}")
+        one_line_error(snare_feat_here("rm", "--encoder", key, "--store", src), key, f"being written by pid {proc.pid}")
         fifo = chunk.with_name("fifo")
         chunk.rename(fifo)
         chunk.write_bytes(data)
@@ -575,10 +576,10 @@ def test_writing_through_a_caching_file_system_is_refused_before_anything_is_wri
     run_extract(cfg)
     dst = tmp_path / "dst.zarr"
     for protocol in ("simplecache", "filecache", "blockcache"):
-        one_line_error(snare_feat("copy", cfg.store, f"{protocol}::file://{dst}"), f"{protocol}::", f"file://{dst}")
+        one_line_error(snare_feat_here("copy", cfg.store, f"{protocol}::file://{dst}"), f"{protocol}::", f"file://{dst}")
         assert not dst.exists()  # no partial destination
     args = ["--screenshots", tmp_path / "shots", "--model", TINY_CONFIG, "--pretrained", "none", "--workers", "0"]
-    one_line_error(snare_feat("extract", *args, "--store", f"simplecache::file://{dst}"), "simplecache::")
+    one_line_error(snare_feat_here("extract", *args, "--store", f"simplecache::file://{dst}"), "simplecache::")
     assert not dst.exists()
     assert copy_store(f"simplecache::file://{cfg.store}", str(dst))[0]["problems"] == []  # reading through it is fine
 

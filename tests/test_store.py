@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import TINY_CONFIG, make_screenshots, one_line_error, snare_feat
+from conftest import TINY_CONFIG, make_screenshots, one_line_error, snare_feat_here
 
 from snare_features.errors import MissingFeaturesError, StoreError
 from snare_features.store import FeatureStore, GroupSpec, TextFeatures, unit_rows_for, views_spec
@@ -155,22 +155,22 @@ def test_bad_stores_are_one_line_errors_of_every_command(tmp_path: Path) -> None
     args = ["extract", "--screenshots", tmp_path / "shots", *TINY]
     a_file = tmp_path / "a-file"
     a_file.write_text("hello")
-    one_line_error(snare_feat(*args, "--store", a_file), str(a_file), "is a file")
-    one_line_error(snare_feat("info", "--store", a_file), str(a_file))
+    one_line_error(snare_feat_here(*args, "--store", a_file), str(a_file), "is a file")
+    one_line_error(snare_feat_here("info", "--store", a_file), str(a_file))
     junk = tmp_path / "junk.zarr"
     junk.mkdir()
     (junk / "zarr.json").write_text("{nonsense")
-    one_line_error(snare_feat(*args, "--store", junk), "zarr.json", "not valid Zarr metadata")
-    one_line_error(snare_feat("info", "--store", junk), "zarr.json")
+    one_line_error(snare_feat_here(*args, "--store", junk), "zarr.json", "not valid Zarr metadata")
+    one_line_error(snare_feat_here("info", "--store", junk), "zarr.json")
     (junk / "zarr.json").write_text("[" * 100_000 + "]" * 100_000)
-    one_line_error(snare_feat("verify", "--store", junk), "zarr.json")
+    one_line_error(snare_feat_here("verify", "--store", junk), "zarr.json")
     array = tmp_path / "array.zarr"
     zarr.create_array(str(array), shape=(3,), dtype="f4")
-    one_line_error(snare_feat(*args, "--store", array), "array where a feature-store group belongs")
-    one_line_error(snare_feat(*args, "--store", "foo://x"), "foo://x", "Protocol not known")
+    one_line_error(snare_feat_here(*args, "--store", array), "array where a feature-store group belongs")
+    one_line_error(snare_feat_here(*args, "--store", "foo://x"), "foo://x", "Protocol not known")
     nested = tmp_path / "nested.json"
     nested.write_text("[" * 100_000 + "]" * 100_000)
-    one_line_error(snare_feat(*args, "--annotations", nested, "--store", tmp_path / "s.zarr"), str(nested),
+    one_line_error(snare_feat_here(*args, "--annotations", nested, "--store", tmp_path / "s.zarr"), str(nested),
                    "nested too deeply")
     assert a_file.read_text() == "hello" and (junk / "zarr.json").exists()
 

@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from conftest import snare_feat
+from conftest import snare_feat, snare_feat_here
 from PIL import Image
 from scipy import stats
 
@@ -67,7 +67,7 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
         assert png.size[0] > 800
 
     mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "study").glob("*/seed-*/last.pt")}
-    again = snare_feat("study", "--train", folds / "train.json", "--val", folds / "val.json", "--store",
+    again = snare_feat_here("study", "--train", folds / "train.json", "--val", folds / "val.json", "--store",
                        tiny_store.store_path, "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5",
                        "--views", "2", "--out", tmp_path / "study")  # the CLI re-reads the finished runs
     assert again.returncode == 0, again.stderr
@@ -78,7 +78,7 @@ def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path)
     out = tmp_path / "study"
     common = ("study", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
               "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5", "--views", "", "--out", out)
-    done = snare_feat(*common, "--variants", "match", "--json")
+    done = snare_feat_here(*common, "--variants", "match", "--json")
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)  # --json: only the JSON on stdout
     assert list(result["variants"]) == ["magic", "match"]  # MAGiC is every row's reference, so it always runs
@@ -88,7 +88,7 @@ def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path)
     with Image.open(out / "study.png") as png:  # the bars alone: --views "" leaves no fewer-views curve to draw
         assert 800 < png.size[0] < 1000
 
-    wrong = snare_feat(*common, "--variants", "magic,no-such-row")
+    wrong = snare_feat_here(*common, "--variants", "magic,no-such-row")
     assert wrong.returncode != 0 and "--variants: no variant no-such-row" in wrong.stderr
     assert len(wrong.stderr.strip().splitlines()) == 1
 

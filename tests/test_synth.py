@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from conftest import one_line_error, snare_feat
+from conftest import one_line_error, snare_feat_here
 from typer.testing import CliRunner
 
 from snare_features.producers.render import is_complete, render_views
@@ -239,7 +239,7 @@ def test_synth_into_a_folder_that_is_not_ours_is_refused_and_nothing_is_overwrit
     (out / "folds").mkdir(parents=True)
     (out / "folds" / "train.json").write_text('["a user\'s annotations"]')
     (out / "objects.json").write_text('{"a user\'s": "objects"}')
-    one_line_error(snare_feat("synth", "--out", out, "--objects", "20", "--no-render"),
+    one_line_error(snare_feat_here("synth", "--out", out, "--objects", "20", "--no-render"),
                    f"{out}: not empty and not made by snare-feat")
     assert (out / "folds" / "train.json").read_text() == '["a user\'s annotations"]'
     assert (out / "objects.json").read_text() == '{"a user\'s": "objects"}'

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import SNARE_FEAT, interruptible, one_line_error, snare_feat
+from conftest import SNARE_FEAT, interruptible, one_line_error, snare_feat, snare_feat_here
 
 from magic_model.config import TrainConfig
 from magic_model.evaluate import evaluate, predict
@@ -74,7 +74,8 @@ def test_a_run_config_naming_its_group_by_a_path_is_refused(trained, tmp_path: P
     path is refused, naming the file and the field."""
     run = copy_run(trained, tmp_path / "run")
     edit_config(run, encoder="../../elsewhere", config_encoder="../../elsewhere")
-    one_line_error(snare_feat("eval", run), f"{run / 'config.json'}: encoder: '../../elsewhere' is not a plain name")
+    one_line_error(snare_feat_here("eval", run),
+                   f"{run / 'config.json'}: encoder: '../../elsewhere' is not a plain name")
 
 
 def test_resuming_a_sweep_writes_where_it_is_not_where_its_file_says(tiny_store, tmp_path: Path) -> None:
@@ -94,16 +95,16 @@ def test_a_sweep_into_runs_of_another_model_is_refused(tiny_store, tmp_path: Pat
     common = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
               "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5", "--no-progress", "--seeds", "0-0",
               "--out", out]
-    assert snare_feat(*common, "--model", "magic").returncode == 0
+    assert snare_feat_here(*common, "--model", "magic").returncode == 0
     before = {name: (out / name).read_bytes() for name in ("sweep.json", "seed-0/config.json")}
-    one_line_error(snare_feat(*common, "--model", "match"),
+    one_line_error(snare_feat_here(*common, "--model", "match"),
                    f"{out}: holds a seed sweep with other options: model = 'magic' (now 'match')", "another --out")
     (out / "sweep.json").unlink()  # a seed trained on its own (no sweep record) is checked as well
-    one_line_error(snare_feat(*common, "--model", "match"),
+    one_line_error(snare_feat_here(*common, "--model", "match"),
                    f"{out / 'seed-0'}: holds a run trained with other options: model = 'magic' (now 'match')")
     assert (out / "seed-0" / "config.json").read_bytes() == before["seed-0/config.json"]
     (out / "sweep.json").write_bytes(before["sweep.json"])
-    again = snare_feat(*common, "--model", "magic", "--epochs", "2")  # the same options: more epochs resume it
+    again = snare_feat_here(*common, "--model", "magic", "--epochs", "2")  # the same options: more epochs resume it
     assert again.returncode == 0, again.stderr
     assert [m["epoch"] for m in read_metrics(out / "seed-0")] == [1, 2]
 
@@ -117,7 +118,7 @@ def test_train_into_a_folder_that_is_not_a_run_of_ours_is_refused_and_nothing_is
     (folder / "best.pt").write_bytes(b"a user's weights")
     hidden = folder / ".notes.tmp-999999999-1.txt"
     hidden.write_text("a user's notes")
-    one_line_error(snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+    one_line_error(snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
                               tiny_store.store_path, "--epochs", "1", "--no-progress", "--out", folder),
                    f"{folder}: not empty and not made by snare-feat")
     assert sorted(p.name for p in folder.iterdir()) == [".notes.tmp-999999999-1.txt", "best.pt"]
@@ -125,7 +126,7 @@ def test_train_into_a_folder_that_is_not_a_run_of_ours_is_refused_and_nothing_is
 
 
 def test_predict_into_a_folder_is_refused_naming_it(trained, tmp_path: Path, tiny_store) -> None:
-    one_line_error(snare_feat("predict", trained, "--annotations", tiny_store.test, "--out", tmp_path),
+    one_line_error(snare_feat_here("predict", trained, "--annotations", tiny_store.test, "--out", tmp_path),
                    f"{tmp_path}: is a folder; the prediction file is one file")
 
 
@@ -159,7 +160,7 @@ def test_a_config_edited_to_name_another_group_is_refused_by_eval_predict_and_re
                              ("best.pt", ["predict", run, "--annotations", tiny_store.test, "--out",
                                           tmp_path / "preds.json"]),
                              ("last.pt", ["train", "--resume", run, "--epochs", "2", "--no-progress"])):
-        one_line_error(snare_feat(*args), f"{run / checkpoint}: trained on encoder group {tiny_store.key}, but "
+        one_line_error(snare_feat_here(*args), f"{run / checkpoint}: trained on encoder group {tiny_store.key}, but "
                                           f"{run / 'config.json'} names {other}")
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
     assert not (tmp_path / "preds.json").exists()
@@ -170,7 +171,7 @@ def test_a_best_checkpoint_in_place_of_last_is_refused_on_resume(trained, tmp_pa
     run = copy_run(trained, tmp_path / "run")
     shutil.copy(run / "best.pt", run / "last.pt")
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
-    one_line_error(snare_feat("train", "--resume", run, "--epochs", "2", "--no-progress"),
+    one_line_error(snare_feat_here("train", "--resume", run, "--epochs", "2", "--no-progress"),
                    f"{run / 'last.pt'}: holds no optimizer, scheduler, rng, best")
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
 
@@ -182,11 +183,11 @@ def test_a_checkpoint_whose_format_is_not_a_number_is_refused(trained, tmp_path:
     run = copy_run(trained, tmp_path / "run")
     state = torch.load(run / "best.pt", weights_only=True)
     torch.save({**state, "format": "2"}, run / "best.pt")
-    one_line_error(snare_feat("eval", run), f"{run / 'best.pt'}: checkpoint format '2' is not a whole number")
+    one_line_error(snare_feat_here("eval", run), f"{run / 'best.pt'}: checkpoint format '2' is not a whole number")
 
 
 def test_eval_names_the_split_as_given(trained) -> None:
-    result = snare_feat("eval", trained)
+    result = snare_feat_here("eval", trained)
     assert result.returncode == 0 and result.stdout.startswith("val  "), result.stdout
 
 
@@ -368,11 +369,11 @@ def test_missing_rows_hint_gives_the_whole_extract_command(tiny_store, tmp_path:
 def test_resume_refuses_contradicting_options_and_applies_more_epochs(trained_run, tmp_path: Path) -> None:
     run = copy_run(trained_run, tmp_path / "run")
     before = (run / "metrics.jsonl").read_text()
-    one_line_error(snare_feat("train", "--resume", run, "--lr", "0.1", "--model", "match"),
+    one_line_error(snare_feat_here("train", "--resume", run, "--lr", "0.1", "--model", "match"),
                    "keeps its options", "lr = 0.001 (given 0.1)", "model = 'magic' (given 'match')")
-    one_line_error(snare_feat("train", "--resume", run, "--out", tmp_path / "x"), "--out starts a new run")
+    one_line_error(snare_feat_here("train", "--resume", run, "--out", tmp_path / "x"), "--out starts a new run")
     assert (run / "metrics.jsonl").read_text() == before
-    result = snare_feat("train", "--resume", run, "--epochs", "4", "--lr", "0.001", "--no-progress", "--json")
+    result = snare_feat_here("train", "--resume", run, "--epochs", "4", "--lr", "0.001", "--no-progress", "--json")
     assert result.returncode == 0, result.stderr
     assert f"{run}: epochs 2 -> 4" in result.stderr
     assert [m["epoch"] for m in read_metrics(run)] == [1, 2, 3, 4]
@@ -396,7 +397,7 @@ def test_sweep_and_compare_cope_with_a_split_without_blind_entries(tiny_store, t
 
 def test_sweep_resume_applies_more_epochs_to_every_seed(tiny_store, tmp_path: Path) -> None:
     sweep(config(tiny_store, tmp_path / "sweep", epochs=1), [0, 1])
-    result = snare_feat("train", "--resume", tmp_path / "sweep", "--epochs", "2", "--no-progress")
+    result = snare_feat_here("train", "--resume", tmp_path / "sweep", "--epochs", "2", "--no-progress")
     assert result.returncode == 0, result.stderr
     for seed in (0, 1):
         assert [m["epoch"] for m in read_metrics(tmp_path / "sweep" / f"seed-{seed}")] == [1, 2]
