@@ -25,12 +25,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 POLICIES = {"spin (before)": {"GOMP_SPINCOUNT": "300000"},  # libgomp's own default, spelled out: kept as the user's
             "passive (now)": {},  # the console script / runtime.quiet_openmp default
-            "short spin": {"GOMP_SPINCOUNT": "10000"}}  # a candidate middle way: spin briefly, then sleep
+            "short spin": {"GOMP_SPINCOUNT": "10000"},  # a candidate middle way: spin briefly, then sleep
+            "spin 1000": {"GOMP_SPINCOUNT": "1000"}}  # a shorter one
 DEFAULT_POLICIES = ("spin (before)", "passive (now)")
-FIGURES = ("warmup", "train-fp32", "train-bf16", "extract", "parallel")
+FIGURES = ("warmup", "train-fp32", "train-bf16", "extract", "parallel", "sequential")
 UNITS = {"warmup": "ms/step", "train-fp32": "samples/s", "train-bf16": "samples/s", "extract": "images/s",
-         "parallel": "s"}
-HIGHER_IS_BETTER = {"warmup": False, "train-fp32": True, "train-bf16": True, "extract": True, "parallel": False}
+         "parallel": "s", "sequential": "s"}
+HIGHER_IS_BETTER = {"warmup": False, "train-fp32": True, "train-bf16": True, "extract": True, "parallel": False,
+                    "sequential": False}
 
 
 # -- the figures, each run in its own process ------------------------------------------------------------------
@@ -121,8 +123,10 @@ def figure_extract(work: Path) -> float:
     return len(ids) * 8 / (time.perf_counter() - t0)
 
 
-def figure_parallel(work: Path) -> float:
-    """Wall time of `snare-feat train --seeds 0-1 --parallel 2` (1 epoch each) on a small real store."""
+def figure_parallel(work: Path, parallel: bool = True) -> float:
+    """Wall time of `snare-feat train --seeds 0-1 --parallel 2` (1 epoch each) on a small real store; with
+    `parallel` False the same two runs one after the other in one process with all the cores (the "sequential"
+    figure, to tell whether two workers of cores/2 threads beat one of all of them)."""
     store = work / "parallel-store"
     sys.path.insert(0, str(ROOT / "tests"))
     if not (store / "features.zarr").exists():
@@ -146,7 +150,8 @@ def figure_parallel(work: Path) -> float:
     t0 = time.perf_counter()
     subprocess.run([str(Path(sys.executable).with_name("snare-feat")), "train", "--train", str(store / "train.json"),
                     "--val", str(store / "val.json"), "--store", str(store / "features.zarr"), "--seeds", "0-1",
-                    "--parallel", "2", "--epochs", "1", "--warmup-steps", "5", "--no-progress", "--out", str(out)],
+                    *(["--parallel", "2"] if parallel else []), "--epochs", "1", "--warmup-steps", "5",
+                    "--no-progress", "--out", str(out)],
                    check=True, capture_output=True)
     return time.perf_counter() - t0
 
@@ -158,7 +163,7 @@ def child(name: str, work: Path) -> float:
         return figure_train(name.removeprefix("train-"))
     if name == "extract":
         return figure_extract(work)
-    return figure_parallel(work)
+    return figure_parallel(work, parallel=name == "parallel")
 
 
 # -- the side-by-side table ------------------------------------------------------------------------------------
@@ -196,7 +201,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for name in figures:  # set-up (screenshots, a store) outside the timed runs
-            if name in ("extract", "parallel"):
+            if name in ("extract", "parallel", "sequential"):
                 measure(name, POLICIES["passive (now)"], work)
         for k in levels:
             procs = burners(k)

@@ -34,7 +34,9 @@ class DemoConfig:
     pretrained: str | None = None  # real weights: skip the warm-up
     warmup_steps: int = 2500  # contrastive warm-up steps (only without real weights); 400 left test at chance
     pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
-    epochs: int = 20  # validation plateaus after about 5 epochs at this size
+    # At 20 epochs MAGiC's best validation came at epoch 9, MATCH's at 7 (the LR is constant after its warm-up, so a
+    # 12-epoch run is the first 12 epochs of a 20-epoch one); 12 keeps `make demo` under 10 minutes
+    epochs: int = 12
     lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
     workers: int = 1
     device: str = "auto"  # training and evaluation
