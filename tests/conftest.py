@@ -15,15 +15,25 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-import pytest
-import torchvision  # noqa: F401
-from PIL import Image, ImageDraw
+from snare_features import runtime
 
-from snare_features.encoders import EncoderSpec
-from snare_features.extract import ExtractConfig, run_extract
-from snare_features.fileio import is_temp
-from snare_features.sources import ViewSource
+# As the console script does, before torch loads: OpenMP threads that sleep while they wait. `make test` runs
+# `pytest -n auto`, one worker process per core; each gets its share of the cores (cores / workers torch threads,
+# as snare-feat gives N local workers), so the suite on a busy machine slows by its fair share, not 10x.
+runtime.quiet_openmp()
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+import torchvision  # noqa: E402, F401
+from PIL import Image, ImageDraw  # noqa: E402
+
+torch.set_num_threads(runtime.threads_per_worker(int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+
+from snare_features.encoders import EncoderSpec  # noqa: E402
+from snare_features.extract import ExtractConfig, run_extract  # noqa: E402
+from snare_features.fileio import is_temp  # noqa: E402
+from snare_features.sources import ViewSource  # noqa: E402
 
 # torchvision is imported above on purpose: some tests render with OSMesa in the pytest process, and
 # torchvision's extension segfaults when it first loads after an OSMesa context exists (any test order).
