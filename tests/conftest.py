@@ -202,18 +202,16 @@ def snare_feat_here(*args: str, cwd: Path | None = None) -> subprocess.Completed
     import io
     import warnings
 
-    import torch
-
     from cli import app
     from snare_features import interrupts
 
-    saved = (sys.argv, dict(os.environ), signal.getsignal(signal.SIGINT), warnings.showwarning,
-             list(app._INTERRUPT_HINT), torch.get_num_threads())
+    argv, environ, on_sigint = sys.argv, dict(os.environ), signal.getsignal(signal.SIGINT)
+    hint, threads, here = list(app._INTERRUPT_HINT), torch.get_num_threads(), os.getcwd()
     out, err = io.StringIO(), io.StringIO()
     code: object = 0
-    try:
-        with (contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings(),
-              contextlib.chdir(cwd or Path.cwd())):
+    try:  # catch_warnings restores the filters and the showwarning hook that main() replaces
+        os.chdir(cwd or here)  # contextlib.chdir needs Python 3.11; the project supports 3.10
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # as PYTHONWARNINGS=ignore does for `snare_feat`
             torch.set_num_threads(1)  # as its OMP_NUM_THREADS=1 does
             sys.argv = ["snare-feat", *map(str, args)]
@@ -222,13 +220,13 @@ def snare_feat_here(*args: str, cwd: Path | None = None) -> subprocess.Completed
             except SystemExit as done:
                 code = done.code
     finally:
-        sys.argv, showwarning = saved[0], saved[3]
+        os.chdir(here)
+        sys.argv = argv
         os.environ.clear()
-        os.environ.update(saved[1])
-        signal.signal(signal.SIGINT, saved[2])
-        warnings.showwarning = showwarning
-        app._INTERRUPT_HINT[:] = saved[4]
-        torch.set_num_threads(saved[5])
+        os.environ.update(environ)
+        signal.signal(signal.SIGINT, on_sigint)
+        app._INTERRUPT_HINT[:] = hint
+        torch.set_num_threads(threads)
         interrupts._received = False
     returncode = code if isinstance(code, int) else (0 if code is None else 1)
     return subprocess.CompletedProcess(["snare-feat", *map(str, args)], returncode, out.getvalue(), err.getvalue())
