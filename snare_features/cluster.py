@@ -12,7 +12,7 @@ import time
 import uuid
 import warnings
 from collections.abc import Callable, Iterable, Iterator
-from functools import partial
+from functools import cache, partial
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -65,15 +65,39 @@ def connect(cluster: str, *, timeout: str = "30s", device: str = "auto", gpus: l
 
 def local_cluster(envs: list[dict[str, str]]) -> Any:
     """A cluster of one single-threaded worker process (a dask Nanny) per environment in `envs`, on this machine:
-    dask's LocalCluster gives every worker the same environment, so the spec is spelled out worker by worker."""
+    dask's LocalCluster gives every worker the same environment, so the spec is spelled out worker by worker.
+    Its workers get `WORKER_CLOSE_S` to stop when it closes (`patient_nanny`)."""
     import logging
 
-    from distributed import Nanny, Scheduler, SpecCluster
+    from distributed import Scheduler, SpecCluster
 
-    workers = {i: {"cls": Nanny, "options": {"nthreads": 1, "env": env, "memory_limit": "auto"}}
+    workers = {i: {"cls": patient_nanny(), "options": {"nthreads": 1, "env": env, "memory_limit": "auto"}}
                for i, env in enumerate(envs)}
     return SpecCluster(workers=workers, scheduler={"cls": Scheduler, "options": {"dashboard_address": ":0"}},
                        silence_logs=logging.WARNING, name="snare-feat-local")
+
+
+WORKER_CLOSE_S = 60.0  # how long a closing local worker may take to stop; dask's own 5 s expire on a busy machine
+
+
+@cache
+def patient_nanny() -> type:
+    """dask's Nanny, giving its worker process `WORKER_CLOSE_S` to stop instead of dask's 5 s (4 s to stop, then
+    SIGKILL and 5 s to see it gone). On a loaded machine (2 cores, 2 other busy processes) a worker that had
+    finished its work took longer, and the whole close raised TimeoutError after the work was done. A worker
+    that still has not gone after that is reported with a warning: the results are already written."""
+    from distributed import Nanny
+
+    class PatientNanny(Nanny):
+        async def close(self, timeout: float = WORKER_CLOSE_S, reason: str = "nanny-close") -> Any:
+            try:
+                return await super().close(timeout=timeout, reason=reason)  # reaches "closed" even if it raises
+            except TimeoutError:
+                warnings.warn(f"a local dask worker ({self.address_safe}) had not stopped {timeout:.0f} s after "
+                              "it was asked to, and was killed", stacklevel=1)
+                return "OK"
+
+    return PatientNanny
 
 
 def _with_worker_threads(fn: Callable[[T], R], item: T) -> R:

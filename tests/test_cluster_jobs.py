@@ -9,6 +9,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from cli.app import get_app
+from snare_features.cluster import WORKER_CLOSE_S, connect, patient_nanny
 from snare_features.producers.render import render_meshes
 
 
@@ -16,7 +17,8 @@ from snare_features.producers.render import render_meshes
 def address():
     from distributed import LocalCluster
 
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
+                      worker_class=patient_nanny()) as cluster:  # dask's 5 s to close failed under load
         yield cluster.scheduler_address
 
 
@@ -58,3 +60,30 @@ def test_a_local_cluster_starts_no_more_workers_than_tasks():
     assert at_most("local:4", 1) == "local:1" and at_most("local:2", 5) == "local:2"
     (seen,) = DaskMapper("local:4", "threads")(lambda _: os.environ.get(THREADS_ENV), [0])
     assert seen == str(available_cores())
+
+
+def test_a_closing_local_cluster_lets_a_slow_worker_stop_instead_of_failing():
+    """On a loaded machine (2 cores, 2 busy processes beside the suite) a local worker took longer than dask's 5 s
+    to stop, and closing the cluster raised TimeoutError after the work was done. Stand-in for the slow stop: a
+    worker still finishing a 6 s task when the cluster closes (a worker waits for its running tasks). dask
+    SIGKILLed it after 4 s, so the task never finished; the patient Nanny lets it finish and closes cleanly."""
+    import time
+    from pathlib import Path
+    from tempfile import TemporaryDirectory
+
+    assert WORKER_CLOSE_S > 6
+    with TemporaryDirectory() as folder:
+        started, done = Path(folder, "started"), Path(folder, "done")
+
+        def slow_stop() -> None:
+            started.touch()
+            time.sleep(6)
+            done.touch()
+
+        with connect("local:1") as client:
+            client.submit(slow_stop, pure=False)
+            deadline = time.monotonic() + 120
+            while not started.exists() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert started.exists()
+        assert done.exists(), "the worker was killed before it had stopped"

@@ -86,7 +86,8 @@ def cluster() -> Iterator[Any]:
     """A real LocalCluster of 2 worker processes, encoders preloaded, shared by the fault tests."""
     from distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0") as local, \
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
+                      worker_class=dist.patient_nanny()) as local, \
             Client(local) as client:
         client.run(jobs.worker_encoder, SPEC)
         yield client
