@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from snare_features.errors import BadInputError
 from snare_features.interrupts import check as check_interrupt
-from snare_features.runtime import apply_threads, worker_envs
+from snare_features.runtime import apply_threads, side_by_side_warning, worker_envs
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -41,10 +41,7 @@ def connect(cluster: str, *, timeout: str = "30s", device: str = "auto", gpus: l
     from distributed import Client
 
     if cluster.startswith(LOCAL):
-        try:
-            n = int(cluster.removeprefix(LOCAL))
-        except ValueError:
-            n = 0
+        n = local_workers(cluster) or 0
         if n < 1:
             raise BadInputError(f"--cluster {cluster!r}: expected local:N with N >= 1 worker processes")
         with local_cluster(worker_envs(n, device, gpus)) as local, Client(local) as client:
@@ -114,15 +111,21 @@ class DaskMapper:
     distributed = True  # runners check this: paths must then be reachable from every worker
 
     def __init__(self, cluster: str, desc: str, *, retries: int = RETRIES, ordered: bool = False,
-                 progress: bool = False, device: str = "auto", gpus: list[int] | None = None) -> None:
+                 progress: bool = False, device: str = "auto", gpus: list[int] | None = None,
+                 warn_side_by_side: bool = False) -> None:
         self.cluster, self.desc, self.retries, self.ordered, self.progress = cluster, desc, retries, ordered, progress
         self.device, self.gpus = device, gpus  # what local workers are given (`connect`)
+        self.warn_side_by_side = warn_side_by_side  # training runs: say when local workers starve each other
 
     def __call__(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[R]:
         items = list(items)
         if not items:
             return
-        client_of = connect(at_most(self.cluster, len(items)), device=self.device, gpus=self.gpus)
+        cluster = at_most(self.cluster, len(items))
+        warning = side_by_side_warning(local_workers(cluster) or 0, self.device) if self.warn_side_by_side else None
+        if warning:
+            warnings.warn(warning, stacklevel=2)
+        client_of = connect(cluster, device=self.device, gpus=self.gpus)
         with client_of as client, contextlib.closing(  # closed (cancel, drain) before the client
                 _stream(client, partial(_with_worker_threads, fn), items, self.desc, self.retries)) as stream:
             with tqdm(total=len(items), desc=self.desc, unit="task", disable=not self.progress) as bar:
@@ -142,14 +145,20 @@ class DaskMapper:
 
 def at_most(cluster: str, tasks: int) -> str:
     """`local:N` with no more workers than tasks (`--parallel 4` with one seed starts one); an address as it is."""
-    if cluster.startswith(LOCAL):
-        try:
-            n = int(cluster.removeprefix(LOCAL))
-        except ValueError:
-            return cluster  # connect refuses it
-        if n > tasks >= 1:
-            return f"{LOCAL}{tasks}"
-    return cluster
+    n = local_workers(cluster)
+    if n is not None and n > tasks >= 1:
+        return f"{LOCAL}{tasks}"
+    return cluster  # an address, or a malformed local:N that connect refuses
+
+
+def local_workers(cluster: str) -> int | None:
+    """N of `local:N`; None for an address or a malformed local:N."""
+    if not cluster.startswith(LOCAL):
+        return None
+    try:
+        return int(cluster.removeprefix(LOCAL))
+    except ValueError:
+        return None
 
 
 def _stream(client: Any, fn: Callable[[T], R], items: list[T], desc: str, retries: int) -> Iterator[tuple[int, R]]:
@@ -196,7 +205,8 @@ def map_on_dask(fn: Callable[[T], R], items: Iterable[T], cluster: str, desc: st
 def dask_mapper(cluster: str, desc: str, device: str = "auto", gpus: list[int] | None = None) -> DaskMapper:
     """The mapper for seed sweeps: one seed a task, results in seed order, one retry (a seed resumes from
     its own checkpoints); local workers get a GPU each for `device` auto or cuda (`connect`)."""
-    return DaskMapper(cluster, desc, retries=1, ordered=True, progress=True, device=device, gpus=gpus)
+    return DaskMapper(cluster, desc, retries=1, ordered=True, progress=True, device=device, gpus=gpus,
+                      warn_side_by_side=True)
 
 
 def runs_mapper(cluster: str | None, parallel: int | None, desc: str, device: str = "auto",

@@ -107,6 +107,20 @@ def uses_gpus(device: str) -> bool:
     return device in ("auto", "cuda")
 
 
+def side_by_side_warning(n_workers: int, device: str, cores: int | None = None) -> str | None:
+    """Why `n_workers` runs side by side on this machine's CPU may lose to the same runs one after another: each
+    gets fewer than 2 torch threads. Measured on 2 cores (docs/performance.md): two 1-epoch runs took 18.6 s with
+    `--parallel 2` and 9.0 s one after the other, and `make study`'s long runs were 1.7x slower side by side.
+    None where the runs are on GPUs or each keeps at least 2 threads."""
+    on_gpu = device.startswith("cuda:") or (uses_gpus(device) and bool(visible_gpus()))
+    threads = threads_per_worker(n_workers, cores)
+    if n_workers < 2 or on_gpu or threads >= 2:
+        return None
+    return (f"{n_workers} runs side by side on {cores or available_cores()} CPU cores get {threads} torch thread "
+            "each; on 2 cores one run after another with every core was about 2x faster (docs/performance.md); "
+            "leave out --parallel / --cluster local:N unless the machine has spare cores")
+
+
 def worker_envs(n_workers: int, device: str = "auto", gpus: Sequence[int] | None = None,
                 cores: int | None = None) -> list[dict[str, str]]:
     """The environment of each of `n_workers` local worker processes: the OpenMP wait policy, its share of the

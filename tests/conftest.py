@@ -185,9 +185,11 @@ def interruptible() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def snare_feat(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run the real console script; its exit code and its stderr are what a user sees."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+def snare_feat(*args: str, cwd: Path | None = None, timeout: float = 300, warnings: bool = False
+               ) -> subprocess.CompletedProcess:
+    """Run the real console script; its exit code and its stderr are what a user sees (Python's warnings only with
+    `warnings`: the libraries' own would bury what a test looks for)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "default" if warnings else "ignore"}
     return subprocess.run([str(SNARE_FEAT), *map(str, args)], capture_output=True, text=True, cwd=cwd,
                           timeout=timeout, env=env)
 

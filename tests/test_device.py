@@ -102,9 +102,12 @@ def test_parallel_seeds_equal_each_seed_alone_with_the_same_threads(tiny_store, 
         torch.set_num_threads(before)
     args = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
             "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5", "--seeds", "0-1"]
-    result = snare_feat(*args, "--parallel", "2", "--out", tmp_path / "parallel", "--no-progress", "--json")
+    result = snare_feat(*args, "--parallel", "2", "--out", tmp_path / "parallel", "--no-progress", "--json",
+                        warnings=True)
     assert result.returncode == 0, result.stderr
     side_by_side = json.loads(result.stdout)
+    on_cpu = not torch.cuda.is_available()
+    assert ("side by side" in result.stderr) == (on_cpu and threads < 2), result.stderr  # the few-cores warning
     assert [r["best"] for r in side_by_side["runs"]] == [r["best"] for r in alone["runs"]]
     for seed in (0, 1):
         assert read_metrics(tmp_path / "parallel" / f"seed-{seed}") == read_metrics(tmp_path / "alone" / f"seed-{seed}")

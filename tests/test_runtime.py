@@ -110,6 +110,16 @@ def test_the_console_script_sets_the_wait_policy_before_torch_loads() -> None:
     assert out.stdout.strip().endswith("policy ACTIVE False"), out.stdout + out.stderr
 
 
+def test_runs_side_by_side_on_too_few_cores_are_warned_about() -> None:
+    """Two 1-thread runs took 2x as long as the same runs one after another on 2 cores (docs/performance.md)."""
+    warning = runtime.side_by_side_warning(2, "cpu", cores=2)
+    assert warning and "1 torch thread" in warning and "2 CPU cores" in warning
+    assert runtime.side_by_side_warning(3, "cpu", cores=4) is not None  # 1 thread each
+    assert runtime.side_by_side_warning(2, "cpu", cores=4) is None  # 2 threads each
+    assert runtime.side_by_side_warning(1, "cpu", cores=1) is None  # nothing side by side
+    assert runtime.side_by_side_warning(2, "cuda:0", cores=2) is None  # the runs are on a GPU
+
+
 def test_sweeps_studies_and_extraction_hand_the_device_and_gpus_to_their_workers() -> None:
     """`--parallel N --gpus 0,2` reaches the workers' environments through the mapper; a malformed --gpus is a
     usage error before anything starts."""
