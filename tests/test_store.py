@@ -99,6 +99,26 @@ def test_text_rows_round_trip_with_tokens_cut_to_the_longest(tmp_path) -> None:
     np.testing.assert_array_equal(got.tokens[1, :2], feats.tokens[0, :2])
 
 
+@pytest.mark.parametrize("count", [99, -1])
+def test_a_stored_token_count_past_the_stored_tokens_is_refused(tmp_path, count: int) -> None:
+    """Stored data are untrusted like the attributes: a text_length edited past max_tokens made readers return
+    that count, and the training data pack a neighbour's tokens into the text. It is a one-line StoreError."""
+    from snare_features.store.export import export_h5
+
+    group = new_group(tmp_path)
+    ids = ["one", "two"]
+    (plan,), _ = group.plan("text", ids)
+    group.write_texts(plan, texts(ids))
+    url = tmp_path / "s.zarr"
+    zarr.open_array(str(url / "g" / "text_length"), mode="r+")[1] = count  # as someone else's store could hold
+    reader = FeatureStore(url).group("g")
+    assert reader.read_texts(["one"]).lengths.tolist() == [2]
+    for read in (lambda: reader.read_texts(["one", "two"]), lambda: export_h5(url, "g", tmp_path / "g.h5")):
+        with pytest.raises(StoreError, match=f"group g: text 'two' has a stored token count of {count}, outside 0..5"):
+            read()
+    assert not (tmp_path / "g.h5").exists()
+
+
 def test_unfinished_units_are_reused_and_unneeded_ones_released(tmp_path) -> None:
     group = new_group(tmp_path)
     group.plan("object", ["a", "b", "c", "d", "e"])  # an interrupted run: three units allocated, none written

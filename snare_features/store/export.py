@@ -90,7 +90,7 @@ def export_h5(store_url: str | Path, key: str | None, out_path: str | Path, bloc
             n = len(texts)
             all_lengths = (group.read_block("text_length", "text", 0, group.n_allocated("text")) if n
                            else np.zeros(0, np.int32))
-            lengths = all_lengths[[r for _, r in text_rows]].astype(np.int32) if n else all_lengths
+            lengths = group.checked_lengths(all_lengths[[r for _, r in text_rows]], texts) if n else all_lengths
             max_len = int(lengths.max()) if n else 0
             tok_dt = group.array("text_tokens").dtype
             _dataset(h5, "text", (n,), strings, data=np.array(texts, dtype=object))

@@ -445,10 +445,21 @@ class GroupReader:
         """(n, n_views, image_dim) in the stored dtype."""
         return self._gather("image", self._lookup("object", ids), "object")
 
+    def checked_lengths(self, stored: np.ndarray, texts: Sequence[str]) -> np.ndarray:
+        """Token counts as stored, each within 0..max_tokens, as int32. Stored values are untrusted like the
+        attributes: a count past the stored tokens made readers pack a neighbour's tokens into a text."""
+        bad = (stored < 0) | (stored > self.max_tokens)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise StoreError(f"{self.store.url}: group {self.key}: text {texts[i]!r} has a stored token count of "
+                             f"{stored[i]}, outside 0..{self.max_tokens} (max_tokens); the group's data were edited "
+                             "or damaged: remove the group (snare-feat rm) and extract it again")
+        return stored.astype(np.int32)
+
     def read_texts(self, texts: Sequence[str]) -> TextFeatures:
         """TextFeatures for the given annotations, tokens cut to the longest of them."""
         rows = self._lookup("text", texts)
-        lengths = self._gather("text_length", rows, "text").astype(np.int32)
+        lengths = self.checked_lengths(self._gather("text_length", rows, "text"), texts)
         cut = int(lengths.max()) if len(lengths) else 1
         return TextFeatures(
             tokens=self._gather("text_tokens", rows, "text", trim=cut),
