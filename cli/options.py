@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from cli.choices import GPUS_HELP, Precision, check_device, check_gpus
+from magic_model.registry import MODELS
 
 STORE_HELP = "Feature store: a local path or an fsspec URL."
 StoreOpt = Annotated[str, typer.Option("--store", help=STORE_HELP)]
@@ -24,3 +25,8 @@ RunPrecisionOpt = Annotated[Precision | None, typer.Option(help=(
     "Autocast precision (auto: the device's native one, as in train). [default: the run's]"))]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result, as one JSON line (for scripts).")]
 GpusOpt = Annotated[str | None, typer.Option(help=GPUS_HELP, callback=check_gpus)]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="NAME=VALUE", help=(
+    "A model hyper-parameter by name, repeatable: --set width=128 --set layers=2; VALUE is JSON (a number, "
+    "true/false, a list). " + "; ".join(f"{m.title}'s: {', '.join(m.option_names)}" for m in MODELS.values()
+                                       if m.option_names)
+    + ". The defaults are the authors'; the run's config.json records every value."))]

@@ -10,7 +10,7 @@ import typer
 
 from cli.app import app, on_interrupt
 from cli.choices import DataOrder, parse_seeds
-from cli.options import DeviceOpt, GpusOpt, PrecisionOpt, StoreOpt
+from cli.options import DeviceOpt, GpusOpt, PrecisionOpt, SetOpt, StoreOpt
 from magic_model.config import DEFAULT_STORE, absolute
 
 
@@ -36,6 +36,7 @@ def study_cmd(
         "Only these rows, comma-separated; MAGiC always runs. The rows: magic, no-object-context, "
         "no-view-context, no-context, match, zero-shot, and per --views K magic-Kv, match-Kv (e.g. "
         "magic,match,magic-2v)."))] = None,
+    settings: SetOpt = None,
     cluster: Annotated[str | None, typer.Option(
         help="Spread the runs over dask: 'local:N' worker processes or a scheduler address.")] = None,
     parallel: Annotated[int | None, typer.Option(min=1, help="Train N runs side by side on this machine's device."
@@ -59,7 +60,7 @@ def study_cmd(
 
       snare-feat study --train train.json --val val.json --seeds 0-9 --cluster local:2 --out runs/study10
     """
-    from magic_model.config import TrainConfig
+    from magic_model.config import TrainConfig, parse_settings
     from magic_model.study import StudyConfig, format_study, run_study, unused_views
     from snare_features.errors import BadInputError
 
@@ -70,7 +71,8 @@ def study_cmd(
     except ValueError:
         raise BadInputError(f"--views {views!r}: expected view counts like 1,2,4") from None
     base = TrainConfig(train=absolute(train), val=absolute(val), out=absolute(out), store=absolute(store),
-                       encoder=encoder, epochs=epochs, warmup_steps=warmup_steps, batch_size=batch_size,
+                       encoder=encoder, options=parse_settings(settings), epochs=epochs, warmup_steps=warmup_steps,
+                       batch_size=batch_size,
                        data_order=data_order.value, device=device, precision=precision.value if precision else "auto")
     from snare_features.cluster import runs_mapper
     from snare_features.runtime import parse_gpus

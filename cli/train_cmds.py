@@ -13,7 +13,7 @@ import typer
 
 from cli.app import app, on_interrupt
 from cli.choices import MODEL_HELP, DataOrder, ModelName, PredictionFormat, Split, parse_seeds
-from cli.options import DeviceOpt, GpusOpt, JsonOpt, PrecisionOpt, RunDir, RunPrecisionOpt, StoreOpt
+from cli.options import DeviceOpt, GpusOpt, JsonOpt, PrecisionOpt, RunDir, RunPrecisionOpt, SetOpt, StoreOpt
 from magic_model.config import DEFAULT_STORE, EVAL_VIEW_DRAWS, absolute
 from magic_model.hparams import MagicConfig
 from magic_model.registry import MODELS, model_entry
@@ -127,6 +127,7 @@ def train_cmd(
     ] = None,
     dropout: Annotated[float | None, typer.Option(
         help=f"Dropout of the model (default {MagicConfig.dropout}, as the authors').")] = None,
+    settings: SetOpt = None,
     seed: Annotated[int | None, typer.Option(help="Seed of one run (default 0).")] = None,
     seeds: Annotated[
         str | None, typer.Option(help="Seed sweep A-B: OUT/seed-<s> each, OUT/summary.json.")
@@ -173,7 +174,7 @@ def train_cmd(
     A resumed run keeps the options in its config.json; only --epochs may change (more epochs). One
     process writes a run directory at a time.
     """
-    from magic_model.config import TrainConfig, model_options
+    from magic_model.config import TrainConfig, model_options, parse_settings
     from magic_model.sweep import is_sweep, resume_sweep, sweep
     from magic_model.train import resume as resume_run
     from magic_model.train import train as train_run
@@ -205,7 +206,8 @@ def train_cmd(
         encoder=encoder,
         model=model,
         options=model_options(no_object_context=no_object_context, no_view_context=no_view_context,
-                              view_mask=view_mask, lang_mask=lang_mask, dropout=dropout),
+                              view_mask=view_mask, lang_mask=lang_mask, dropout=dropout,
+                              settings=parse_settings(settings)),
         views=views,
         objects=objects,
         epochs=epochs,

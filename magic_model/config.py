@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -181,13 +181,45 @@ def absolute(path: str | Path) -> str:
     return str(path) if "://" in str(path) else str(Path(path).resolve())
 
 
+TRAINING_FIELDS = frozenset(f.name for f in dataclasses.fields(TrainConfig))
+
+
+def parse_settings(pairs: Sequence[str] | None) -> dict[str, Any]:
+    """`--set NAME=VALUE` pairs as model options: VALUE is read as JSON (`64`, `0.2`, `true`, `[512, 256]`), data
+    and never code; which names a model has and what type each takes, its config checks (`ModelEntry.config`)."""
+    settings: dict[str, Any] = {}
+    for pair in pairs or ():
+        name, equals, text = pair.partition("=")
+        name = name.strip().replace("-", "_")
+        if not equals or not name.isidentifier():
+            raise BadInputError(f"--set {pair!r}: expected NAME=VALUE, e.g. --set width=128")
+        if name in TRAINING_FIELDS:
+            raise BadInputError(f"--set {name}: a training option, not a model option; give "
+                                f"--{name.replace('_', '-')}")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            raise BadInputError(f"--set {pair!r}: {text!r} is not a value; give a number, true/false or a list "
+                                "like [512, 256]") from None
+        if name in settings and settings[name] != value:
+            raise BadInputError(f"--set {name}: given twice ({settings[name]!r} and {value!r})")
+        settings[name] = value
+    return settings
+
+
 def model_options(*, no_object_context: bool = False, no_view_context: bool = False, view_mask: float | None = None,
-                  lang_mask: float | None = None, dropout: float | None = None) -> dict[str, Any]:
-    """The model options that `train`'s flags give (`--no-object-context` is `object_context = False`, a value
-    left out is None); the rest take the model's defaults."""
+                  lang_mask: float | None = None, dropout: float | None = None,
+                  settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The model options that `train`'s flags and `--set NAME=VALUE` give (`--no-object-context` is
+    `object_context = False`, a value left out is None); the rest take the model's defaults. An option given by its
+    flag and by `--set` is refused rather than one of them silently winning."""
     given = {"object_context": False if no_object_context else None, "view_context": False if no_view_context else None,
              "view_mask": view_mask, "lang_mask": lang_mask, "dropout": dropout}
-    return {k: v for k, v in given.items() if v is not None}
+    flags = {k: v for k, v in given.items() if v is not None}
+    both = sorted(set(flags) & set(settings or {}))
+    if both:
+        raise BadInputError(f"--set {both[0]}: that option has its own flag, given too; give it once")
+    return flags | dict(settings or {})
 
 
 def _plain(value: Any) -> Any:
@@ -211,7 +243,9 @@ def resume_changes(given: dict[str, Any]) -> dict[str, Any]:
     config are left out."""
     changes = {}
     for name, value in given.items():
-        if name in RESUME_OPTIONS:
+        if name == "settings":  # --set NAME=VALUE: model options, compared by their own names
+            changes.update(parse_settings(value))
+        elif name in RESUME_OPTIONS:
             field_name, convert = RESUME_OPTIONS[name]
             changes[field_name] = convert(value)
     return changes

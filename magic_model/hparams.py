@@ -42,6 +42,8 @@ class MagicConfig:
 
     def __post_init__(self) -> None:
         _fraction(self, "dropout", "view_mask", "lang_mask")
+        if self.width % self.heads:  # torch's attention would stop on an assert deep in the model's build
+            raise BadInputError(f"width = {self.width} and heads = {self.heads}: width must be a multiple of heads")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from magic_model.config import TrainConfig
-from magic_model.registry import model_entry
+from magic_model.registry import MODELS, model_entry
 from magic_model.sweep import Mapper, seed_mean, seed_std, train_one
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, claim_folder, read_json
@@ -84,6 +84,16 @@ class StudyConfig:
     views: tuple[int, ...] = (1, 2, 4)
     only: tuple[str, ...] | None = None  # a subset of the variants (MAGiC always runs)
 
+    def __post_init__(self) -> None:
+        """`base.options` (`--set`) apply to every row whose model has them; a row's own options define it."""
+        defining = sorted({k for v in study_variants(self.views) for k in v.options} & set(self.base.options))
+        if defining:
+            raise BadInputError(f"--set {defining[0]}: the study's rows set it themselves (its variants)")
+        known = {name for entry in MODELS.values() for name in entry.option_names}
+        unknown = sorted(set(self.base.options) - known)
+        if unknown:
+            raise BadInputError(f"--set {unknown[0]}: no model of the study has that option")
+
     def variants(self) -> list[Variant]:
         return study_variants(self.views, self.only)
 
@@ -92,7 +102,8 @@ class StudyConfig:
         out = Path(self.base.out)
         runs = []
         for variant in self.variants():
-            base = replace(self.base, model=variant.model, options=dict(variant.options), views=variant.views,
+            shared = {k: v for k, v in self.base.options.items() if k in model_entry(variant.model).option_names}
+            base = replace(self.base, model=variant.model, options=shared | variant.options, views=variant.views,
                            warmup_steps=self.base.warmup_steps if model_entry(variant.model).warms_up else None)
             if not variant.seeded:
                 runs.append((variant, replace(base, seed=0, epochs=None, out=str(out / variant.name))))

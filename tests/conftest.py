@@ -40,6 +40,11 @@ from snare_features.sources import ViewSource  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SNARE = ROOT / "tests" / "data" / "snare" / "folds_adversarial"  # the real SNARE files (tests/data/snare/README.md)
 TINY_CONFIG = ROOT / "tests" / "data" / "tiny-clip.json"
+# MAGiC at a quarter of the authors' width, one layer (34 k parameters of 1.5 M): for the tests of training's
+# plumbing (run files, resume, sweeps, clusters, refusals), which need a real MAGiC but not the authors' size; a
+# 2-epoch tiny-store run takes 2-4 s instead of 10. The recipe's and the model's own tests keep the defaults.
+SMALL_MAGIC = {"width": 64, "heads": 4, "feedforward": 64, "head_hidden": 32, "layers": 1}
+SMALL_MAGIC_ARGS = tuple(arg for name, value in SMALL_MAGIC.items() for arg in ("--set", f"{name}={value}"))
 
 
 def tiny_spec(precision: str = "fp32") -> EncoderSpec:
@@ -151,8 +156,8 @@ def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> TinyStore:
 
 @pytest.fixture(scope="session")
 def trained_run(tiny_store: TinyStore, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One finished MAGiC run of 2 epochs on the tiny store (seed 3, batch 32, 5 warm-up steps), trained once on
-    one torch thread for the whole session: tests read it or copy it before changing anything."""
+    """One finished MAGiC run (SMALL_MAGIC) of 2 epochs on the tiny store (seed 3, batch 32, 5 warm-up steps),
+    trained once on one torch thread for the whole session: tests read it or copy it before changing anything."""
     import torch
 
     from magic_model.config import TrainConfig
@@ -163,7 +168,8 @@ def trained_run(tiny_store: TinyStore, tmp_path_factory: pytest.TempPathFactory)
     torch.set_num_threads(1)
     try:
         train(TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), store=str(tiny_store.store_path),
-                          out=str(run), epochs=2, batch_size=32, warmup_steps=5, seed=3), progress=False)
+                          out=str(run), epochs=2, batch_size=32, warmup_steps=5, seed=3, options=SMALL_MAGIC),
+              progress=False)
     finally:
         torch.set_num_threads(before)
     return run

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_CONFIG, one_line_error, snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC, TINY_CONFIG, one_line_error, snare_feat, snare_feat_here
 from PIL import Image
 
 from magic_model import Grounder
@@ -38,6 +38,8 @@ def runs(tiny_store, tmp_path_factory) -> dict[str, Path]:
     base = tmp_path_factory.mktemp("ask_runs")
     out = {}
     for name, options in RUNS.items():
+        if options.get("model", "magic") == "magic":
+            options = {**options, "options": SMALL_MAGIC | options.get("options", {})}
         cfg = TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), store=str(tiny_store.store_path),
                           out=str(base / name), epochs=1 if options.get("model") != "zero-shot" else 0,
                           batch_size=32, warmup_steps=5, device="cpu", **options)

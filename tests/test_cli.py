@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from conftest import snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC, SMALL_MAGIC_ARGS, snare_feat, snare_feat_here
 
 
 def test_the_entry_point_run_in_process_gives_what_the_console_script_gives(tiny_store, tmp_path) -> None:
@@ -57,7 +57,8 @@ def test_a_warmup_longer_than_the_whole_run_is_warned_about_once(tiny_store, tmp
 
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"} | {"OMP_NUM_THREADS": "1"}
     args = [str(SNARE_FEAT), "train", "--train", str(tiny_store.train), "--val", str(tiny_store.val), "--store",
-            str(tiny_store.store_path), "--epochs", "1", "--batch-size", "100", "--device", "cpu", "--no-progress"]
+            str(tiny_store.store_path), "--epochs", "1", "--batch-size", "100", "--device", "cpu", "--no-progress",
+            *SMALL_MAGIC_ARGS]
     long = subprocess.run([*args, "--out", str(tmp_path / "long")], capture_output=True, text=True, env=env,
                           timeout=300)
     assert long.returncode == 0, long.stderr
@@ -78,7 +79,7 @@ def test_study_warns_about_views_that_no_chosen_variant_uses(tiny_store, tmp_pat
     text = " ".join(snare_feat_here("study", "--help").stdout.split())
     assert "magic-Kv, match-Kv" in text and "magic-2v" in text
     args = ["study", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
-            "--seeds", "0-0", "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--json"]
+            "--seeds", "0-0", "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", *SMALL_MAGIC_ARGS, "--json"]
     result = snare_feat_here(*args, "--variants", "magic", "--views", "2,4", "--out", tmp_path / "study")
     assert result.returncode == 0, result.stderr
     assert [line for line in result.stderr.splitlines() if line.startswith("warning:")] == [
@@ -111,7 +112,7 @@ def test_eval_split_test_points_at_the_labelled_test_file(tmp_path) -> None:
 def test_a_one_seed_sweep_says_one_run_instead_of_a_std_of_zero(tiny_store, tmp_path) -> None:
     result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
                         tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu",
-                        "--seeds", "0-0", "--out", tmp_path / "sweep", "--no-progress")
+                        "--seeds", "0-0", "--out", tmp_path / "sweep", "--no-progress", *SMALL_MAGIC_ARGS)
     assert result.returncode == 0, result.stderr
     (std,) = [line for line in result.stdout.splitlines() if line.startswith("std")]
     assert std.split() == ["std", "-", "(1", "run)"]
@@ -124,7 +125,7 @@ def test_train_json_keeps_stdout_for_the_result_and_epochs_in_percent(tiny_store
 
     result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
                         tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--out",
-                        tmp_path / "run", "--json")
+                        tmp_path / "run", *SMALL_MAGIC_ARGS, "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)  # the one line on stdout
     (line,) = [line for line in result.stderr.splitlines() if line.startswith("epoch 1/1")]
@@ -143,7 +144,8 @@ def test_ctrl_c_before_the_first_epoch_does_not_promise_finished_epochs(tiny_sto
     assert "no run was written" in interrupt_hint(tmp_path / "nothing")
     run = tmp_path / "sweep" / "seed-0"
     train(TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(run),
-                      store=str(tiny_store.store_path), epochs=1, warmup_steps=5, device="cpu"), progress=False)
+                      store=str(tiny_store.store_path), epochs=1, warmup_steps=5, device="cpu", options=SMALL_MAGIC),
+          progress=False)
     for folder in (run, tmp_path / "sweep"):
         assert interrupt_hint(folder).startswith(f"finished epochs are kept in {folder}")
     started = tmp_path / "started"

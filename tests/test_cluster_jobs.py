@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from conftest import SMALL_MAGIC_ARGS
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -26,7 +27,7 @@ def test_seed_sweep_one_seed_a_task_equals_local_sweep(tiny_store, address, one_
     """Dask workers run torch on one thread: results are bitwise equal only at the same thread count."""
     common = ["train", "--train", str(tiny_store.train), "--val", str(tiny_store.val), "--store",
               str(tiny_store.store_path), "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5",
-              "--no-progress", "--seeds", "0-1"]
+              "--no-progress", "--seeds", "0-1", *SMALL_MAGIC_ARGS]
     runner = CliRunner()
     for name, extra in (("local", []), ("cluster", ["--cluster", address])):
         result = runner.invoke(get_app(), [*common, *extra, "--out", str(tmp_path / name)])

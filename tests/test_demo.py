@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import SMALL_MAGIC
+
 from magic_model.demo import DemoConfig, run_demo
 from magic_model.rundir import read_config, read_metrics
 from snare_features.store import FeatureStore
@@ -81,7 +83,8 @@ def test_the_demo_never_removes_a_run_it_did_not_make(tiny_store, tmp_path, one_
 
     def config(run, epochs):
         return TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(run),
-                           store=str(tiny_store.store_path), epochs=epochs, batch_size=64, warmup_steps=5)
+                           store=str(tiny_store.store_path), epochs=epochs, batch_size=64, warmup_steps=5,
+                           options=SMALL_MAGIC)
 
     users = tmp_path / "demo" / "runs" / "magic"
     train(config(users, 1), progress=False)
@@ -117,7 +120,8 @@ def test_the_demos_training_shows_a_line_per_epoch(tiny_store, tmp_path, capsys,
     from magic_model.sweep import train_one
 
     cfg = TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(tmp_path / "run"),
-                      store=str(tiny_store.store_path), epochs=2, batch_size=64, warmup_steps=5, device="cpu")
+                      store=str(tiny_store.store_path), epochs=2, batch_size=64, warmup_steps=5, device="cpu",
+                      options=SMALL_MAGIC)
     train_one(cfg, progress=True)
     err = capsys.readouterr().err
     assert [line.split()[:2] for line in err.splitlines() if line.startswith("epoch ") and "val all" in line] == [

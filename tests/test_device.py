@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC, SMALL_MAGIC_ARGS, snare_feat, snare_feat_here
 
 from magic_model.config import TrainConfig
 from magic_model.device import resolve_device, resolve_precision
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def config(tiny_store, out: Path, **options) -> TrainConfig:
     base = dict(train=str(tiny_store.train), val=str(tiny_store.val), store=str(tiny_store.store_path),
-                out=str(out), epochs=2, batch_size=32, warmup_steps=5, seed=5)
+                out=str(out), epochs=2, batch_size=32, warmup_steps=5, seed=5, options=SMALL_MAGIC)
     return TrainConfig(**{**base, **options})
 
 
@@ -101,7 +101,7 @@ def test_parallel_seeds_equal_each_seed_alone_with_the_same_threads(tiny_store, 
     finally:
         torch.set_num_threads(before)
     args = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
-            "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5", "--seeds", "0-1"]
+            "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5", "--seeds", "0-1", *SMALL_MAGIC_ARGS]
     result = snare_feat(*args, "--parallel", "2", "--out", tmp_path / "parallel", "--no-progress", "--json",
                         warnings=True)
     assert result.returncode == 0, result.stderr
@@ -111,7 +111,7 @@ def test_parallel_seeds_equal_each_seed_alone_with_the_same_threads(tiny_store, 
     assert [r["best"] for r in side_by_side["runs"]] == [r["best"] for r in alone["runs"]]
     for seed in (0, 1):
         assert read_metrics(tmp_path / "parallel" / f"seed-{seed}") == read_metrics(tmp_path / "alone" / f"seed-{seed}")
-    refused = snare_feat(*args, "--parallel", "2", "--cluster", "local:2", "--out", tmp_path / "x")
+    refused = snare_feat_here(*args, "--parallel", "2", "--cluster", "local:2", "--out", tmp_path / "x")
     assert refused.returncode == 1 and "not both" in refused.stderr
 
 

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import one_line_error, snare_feat
+from conftest import SMALL_MAGIC, one_line_error, snare_feat
 
 from cli.choices import PredictionFormat
 from magic_model.config import TrainConfig
@@ -46,7 +46,8 @@ def organisers_test_metrics(answers_path: Path, output_path: Path) -> dict[str, 
 def one_run(tiny_store, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("evaluate") / "run"
     train(TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), store=str(tiny_store.store_path),
-                      out=str(out), epochs=2, batch_size=32, warmup_steps=5, seed=3), progress=False)
+                      out=str(out), epochs=2, batch_size=32, warmup_steps=5, seed=3, options=SMALL_MAGIC),
+          progress=False)
     return out
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SNARE_FEAT, one_line_error, snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC_ARGS, SNARE_FEAT, one_line_error, snare_feat, snare_feat_here
 
 from magic_model.rundir import CHECKPOINT_FORMAT, read_metrics
 from magic_model.train import resume
@@ -63,7 +63,7 @@ def test_a_second_writer_of_a_run_directory_is_refused_and_a_dead_ones_lock_take
         tiny_store, tmp_path: Path) -> None:
     run = tmp_path / "run"
     args = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
-            "--epochs", "60", "--batch-size", "32", "--warmup-steps", "5", "--no-progress"]
+            "--epochs", "60", "--batch-size", "32", "--warmup-steps", "5", "--no-progress", *SMALL_MAGIC_ARGS]
     first = subprocess.Popen([str(SNARE_FEAT), *map(str, args), "--out", str(run)], stderr=subprocess.PIPE,
                              env={**os.environ, "OMP_NUM_THREADS": "1"})
     deadline = time.time() + 120

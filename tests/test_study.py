@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from conftest import snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC, SMALL_MAGIC_ARGS, snare_feat, snare_feat_here
 from PIL import Image
 from scipy import stats
 
@@ -29,9 +29,14 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
     kinds = ["size" if i % 3 else "part" for i in range(n_val)]  # as `snare-feat synth` writes kinds.json
     (folds / "kinds.json").write_text(json.dumps({"val": kinds}))
     base = TrainConfig(train=str(folds / "train.json"), val=str(folds / "val.json"), out=str(tmp_path / "study"),
-                       store=str(tiny_store.store_path), epochs=1, batch_size=64, warmup_steps=5)
+                       store=str(tiny_store.store_path), epochs=1, batch_size=64, warmup_steps=5,
+                       options=SMALL_MAGIC)  # --set: every MAGiC row at this size, MATCH at its own
     cfg = StudyConfig(base, (0, 1), views=(2,))
     result = run_study(cfg)
+    options = {name: json.loads((tmp_path / "study" / name / "seed-0" / "config.json").read_text())["config"]
+               ["options"] for name in ("no-view-context", "match")}
+    assert options["no-view-context"]["width"] == 64 and options["no-view-context"]["view_context"] is False
+    assert "width" not in options["match"]  # a shared option goes to the rows whose model has it
 
     names = [v.name for v in study_variants((2,))]
     assert list(result["variants"]) == names == ["magic", "no-object-context", "no-view-context", "no-context",
@@ -69,7 +74,7 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
     mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "study").glob("*/seed-*/last.pt")}
     again = snare_feat_here("study", "--train", folds / "train.json", "--val", folds / "val.json", "--store",
                        tiny_store.store_path, "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5",
-                       "--views", "2", "--out", tmp_path / "study")  # the CLI re-reads the finished runs
+                       "--views", "2", "--out", tmp_path / "study", *SMALL_MAGIC_ARGS)  # re-reads the runs
     assert again.returncode == 0, again.stderr
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes and "match-2v" in again.stdout
 
@@ -77,7 +82,7 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
 def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path) -> None:
     out = tmp_path / "study"
     common = ("study", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
-              "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5", "--views", "", "--out", out)
+              "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5", "--views", "", "--out", out, *SMALL_MAGIC_ARGS)
     done = snare_feat_here(*common, "--variants", "match", "--json")
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)  # --json: only the JSON on stdout
@@ -91,6 +96,15 @@ def test_study_variants_runs_only_the_rows_asked_for(tiny_store, tmp_path: Path)
     wrong = snare_feat_here(*common, "--variants", "magic,no-such-row")
     assert wrong.returncode != 0 and "--variants: no variant no-such-row" in wrong.stderr
     assert len(wrong.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(("options", "message"), [({"view_context": False}, "--set view_context: the study's rows "
+                                                   "set it themselves"),
+                                                  ({"depth": 2}, "--set depth: no model of the study has that option")])
+def test_a_study_refuses_model_options_that_define_its_rows_or_that_no_model_has(options: dict, message: str) -> None:
+    base = TrainConfig(train="train.json", val="val.json", out="study", options=options)
+    with pytest.raises(BadInputError, match=message):
+        StudyConfig(base, (0,))
 
 
 def test_detectable_difference_is_found_four_times_in_five() -> None:
@@ -117,7 +131,7 @@ def test_a_study_rerun_with_another_train_file_refuses_the_runs_trained_on_the_o
     other = tmp_path / "other-train.json"
     other.write_text(json.dumps(json.loads(tiny_store.train.read_text())[:200]))
     base = TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), out=str(tmp_path / "study"),
-                       store=str(tiny_store.store_path), epochs=1, batch_size=64, warmup_steps=5)
+                       store=str(tiny_store.store_path), epochs=1, batch_size=64, warmup_steps=5, options=SMALL_MAGIC)
     run_study(StudyConfig(base, (0,), views=(), only=("magic",)))
     before = (tmp_path / "study" / "magic" / "seed-0" / "config.json").read_bytes()
     again = StudyConfig(replace(base, train=str(other)), (0,), views=(), only=("magic",))

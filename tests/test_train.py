@@ -15,7 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import SNARE_FEAT, interruptible, one_line_error, snare_feat, snare_feat_here
+from conftest import (
+    SMALL_MAGIC,
+    SMALL_MAGIC_ARGS,
+    SNARE_FEAT,
+    interruptible,
+    one_line_error,
+    snare_feat,
+    snare_feat_here,
+)
 
 from magic_model.config import TrainConfig
 from magic_model.evaluate import evaluate, predict
@@ -33,7 +41,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def config(tiny_store, out: Path, **options) -> TrainConfig:
-    base = dict(
+    """A run on the tiny store; MAGiC at SMALL_MAGIC's size unless `options` are given."""
+    small = {"options": dict(SMALL_MAGIC)} if options.get("model", "magic") == "magic" else {}
+    base = dict(**small,
         train=str(tiny_store.train),
         val=str(tiny_store.val),
         store=str(tiny_store.store_path),
@@ -95,7 +105,7 @@ def test_a_sweep_into_runs_of_another_model_is_refused(tiny_store, tmp_path: Pat
     common = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path,
               "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5", "--no-progress", "--seeds", "0-0",
               "--out", out]
-    assert snare_feat_here(*common, "--model", "magic").returncode == 0
+    assert snare_feat_here(*common, "--model", "magic", *SMALL_MAGIC_ARGS).returncode == 0
     before = {name: (out / name).read_bytes() for name in ("sweep.json", "seed-0/config.json")}
     one_line_error(snare_feat_here(*common, "--model", "match"),
                    f"{out}: holds a seed sweep with other options: model = 'magic' (now 'match')", "another --out")
@@ -104,7 +114,7 @@ def test_a_sweep_into_runs_of_another_model_is_refused(tiny_store, tmp_path: Pat
                    f"{out / 'seed-0'}: holds a run trained with other options: model = 'magic' (now 'match')")
     assert (out / "seed-0" / "config.json").read_bytes() == before["seed-0/config.json"]
     (out / "sweep.json").write_bytes(before["sweep.json"])
-    again = snare_feat_here(*common, "--model", "magic", "--epochs", "2")  # the same options: more epochs resume it
+    again = snare_feat_here(*common, "--model", "magic", *SMALL_MAGIC_ARGS, "--epochs", "2")  # more epochs resume it
     assert again.returncode == 0, again.stderr
     assert [m["epoch"] for m in read_metrics(out / "seed-0")] == [1, 2]
 
@@ -249,12 +259,57 @@ def test_a_model_that_reads_tokens_is_refused_on_a_group_without_them(tmp_path: 
     assert summary["best"]["all"] is not None
 
 
+
+def test_model_options_set_by_name_build_that_model_and_a_resume_keeps_them(tiny_store, tmp_path: Path) -> None:
+    """`--set NAME=VALUE` sets any of the model's hyper-parameters (here a small MAGiC): the run builds that size,
+    its config.json records the values, and a resume keeps them (the same value again is fine, another refused)."""
+    from magic_model.models import build_model, n_parameters
+
+    run = tmp_path / "run"
+    result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                             tiny_store.store_path, "--epochs", "1", "--batch-size", "32", "--warmup-steps", "5",
+                             "--no-progress", "--out", run, *SMALL_MAGIC_ARGS)
+    assert result.returncode == 0, result.stderr
+    info = json.loads((run / "config.json").read_text())
+    assert {name: info["config"]["options"][name] for name in SMALL_MAGIC} == SMALL_MAGIC
+    group = FeatureStore(tiny_store.store_path).group()
+    small = build_model("magic", image_dim=group.image_dim, text_width=group.text_width, embed_dim=group.embed_dim,
+                        **SMALL_MAGIC)
+    assert info["n_parameters"] == n_parameters(small) < 100_000  # the authors' size is 1.5 M
+    one_line_error(snare_feat_here("train", "--resume", run, "--set", "width=128"),
+                   f"{run / 'config.json'}: a resumed run keeps its options: width = 64 (given 128)")
+    again = snare_feat_here("train", "--resume", run, "--set", "width=64", "--epochs", "2", "--no-progress")
+    assert again.returncode == 0, again.stderr
+    assert [m["epoch"] for m in read_metrics(run)] == [1, 2]
+
+
+@pytest.mark.parametrize(("setting", "message"), [
+    (["--set", "width"], "--set 'width': expected NAME=VALUE, e.g. --set width=128"),
+    (["--set", "width=wide"], "--set 'width=wide': 'wide' is not a value; give a number, true/false or a list"),
+    (["--set", "width=64", "--set", "width=32"], "--set width: given twice (64 and 32)"),
+    (["--set", "epochs=3"], "--set epochs: a training option, not a model option; give --epochs"),
+    (["--set", "depth=3"], "depth: not options of model 'magic' (its options: width, layers"),
+    (["--set", "hidden=[64]"], "hidden: not options of model 'magic'"),
+    (["--set", "width=-64"], "model option width = -64: expected a value like 256"),
+    (["--set", "width=60"], "width = 60 and heads = 8: width must be a multiple of heads"),
+    (["--set", "dropout=0.2", "--dropout", "0.3"], "--set dropout: that option has its own flag, given too"),
+    (["--set", "view_mask=1.5"], "view_mask = 1.5: must be in [0, 1)"),
+])
+def test_a_bad_model_setting_is_one_line_before_a_run_folder_is_made(tiny_store, tmp_path: Path, setting: list[str],
+                                                                      message: str) -> None:
+    run = tmp_path / "run"
+    one_line_error(snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                                   tiny_store.store_path, "--epochs", "1", "--out", run, *setting), message)
+    assert not run.exists()
+
+
 # -- interrupted, refused and failing runs: Ctrl-C, non-finite input and loss, options checked up front -------
 def test_ctrl_c_during_train_exits_130_and_says_how_to_resume(tiny_store, tmp_path: Path) -> None:
     run = tmp_path / "run"
     proc = subprocess.Popen(
         [str(SNARE_FEAT), "train", "--train", str(tiny_store.train), "--val", str(tiny_store.val), "--store",
-         str(tiny_store.store_path), "--epochs", "200", "--batch-size", "32", "--no-progress", "--out", str(run)],
+         str(tiny_store.store_path), "--epochs", "200", "--batch-size", "32", "--no-progress", "--out", str(run),
+         *SMALL_MAGIC_ARGS],
         stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
         preexec_fn=interruptible)
     deadline = time.time() + 120
@@ -296,7 +351,7 @@ def test_a_ctrl_c_that_a_library_swallows_or_converts_still_exits_130(tiny_store
     result = subprocess.run(
         [sys.executable, "-c", INTERRUPTED_IMPORT, fate, "train", "--train", str(tiny_store.train), "--val",
          str(tiny_store.val), "--store", str(tiny_store.store_path), "--epochs", "30", "--batch-size", "32",
-         "--no-progress", "--out", str(run)],
+         "--no-progress", "--out", str(run), *SMALL_MAGIC_ARGS],
         capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"},
         preexec_fn=interruptible)
     assert result.returncode == 130, result.stderr[-2000:]
@@ -332,7 +387,7 @@ def test_a_non_finite_loss_stops_training_at_that_step(tiny_store, tmp_path: Pat
     assert read_metrics(tmp_path / "run") == []  # no NaN epoch was logged or checkpointed
     result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
                         tiny_store.store_path, "--epochs", "2", "--lr", "1e6", "--warmup-steps", "0",
-                        "--out", tmp_path / "cli-run", "--no-progress")
+                        "--out", tmp_path / "cli-run", "--no-progress", *SMALL_MAGIC_ARGS)
     one_line_error(result, "training loss is", "at step")
 
 
@@ -491,7 +546,7 @@ def test_cli_train_eval_predict_compare(tiny_store, tmp_path: Path) -> None:
         assert result.exit_code == 0, result.output + repr(result.exception)
         return result
 
-    invoke("train", *common, "--seeds", "0-1", "--out", str(tmp_path / "magic"))
+    invoke("train", *common, *SMALL_MAGIC_ARGS, "--seeds", "0-1", "--out", str(tmp_path / "magic"))
     invoke("train", *common, "--model", "match", "--seeds", "0-1", "--out", str(tmp_path / "match"))
     summary = json.loads((tmp_path / "magic/summary.json").read_text())
     assert [r["seed"] for r in summary["runs"]] == [0, 1] and set(summary["mean"]) == {
