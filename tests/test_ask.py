@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL_MAGIC, TINY_CONFIG, one_line_error, snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC, TINY_CONFIG, one_line_error, snare_feat_here
 from PIL import Image
 
 from magic_model import Grounder
@@ -159,7 +159,7 @@ def test_cli_ask_json_equals_eval_and_show_draws_the_answer(runs, entries, tiny_
         folders.append(folder)
     png = tmp_path / "choice.png"
     result = snare_feat_here("ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object",
-                        f"{folders[1]}/*.png", "--json", "--show", png, "--device", "cpu")
+                             f"{folders[1]}/*.png", "--json", "--show", png, "--device", "cpu")
     assert result.returncode == 0, result.stderr
     answer = json.loads(result.stdout)  # --json: the JSON line and nothing else on stdout
     assert answer["objects"] == [str(folders[0]), f"{folders[1]}/*.png"] and answer["views"] == [8, 8]
@@ -167,7 +167,7 @@ def test_cli_ask_json_equals_eval_and_show_draws_the_answer(runs, entries, tiny_
     np.testing.assert_allclose(answer["probabilities"], want[1].numpy(), rtol=0, atol=TOL)
     assert answer["choice"] == int(want[1].argmax())
     human = snare_feat_here("ask", runs["magic"], pairs[1]["annotation"], "--object", folders[0], "--object",
-                       f"{folders[1]}/*.png", "--device", "cpu")
+                            f"{folders[1]}/*.png", "--device", "cpu")
     assert f"choice: {answer['choice']}" in human.stdout
     with Image.open(png) as img:
         assert img.format == "PNG" and img.width > 8 * 128 and img.height > 2 * 128
@@ -254,8 +254,9 @@ def test_other_weights_are_refused_naming_both_keys(runs, tiny_store, tmp_path: 
         Grounder.load(runs["magic"], pretrained=str(tmp_path / "other.pt"), device="cpu")
     shots = tiny_store.screenshots
     ids = sorted(p.name for p in shots.iterdir())[:2]
-    result = snare_feat("ask", runs["magic"], "the red one", "--object", shots / ids[0], "--object", shots / ids[1],
-                        "--pretrained", tmp_path / "other.pt", "--device", "cpu")
+    result = snare_feat_here("ask", runs["magic"], "the red one", "--object", shots / ids[0], "--object",
+                             shots / ids[1],
+                             "--pretrained", tmp_path / "other.pt", "--device", "cpu")
     one_line_error(result, tiny_store.key, found)
 
 
@@ -412,7 +413,7 @@ def test_photo_resized_past_the_pixel_limit_is_refused_before_decoding(runs, tin
                                                 r"256000x64 = 16,384,000 pixels, over the limit of 100,000"):
             grounder.which("the red one", [[good], [photo]])
     one_line_error(snare_feat_here("ask", runs["zero-shot"], "the red one", "--object", good, "--object", long,
-                              "--max-pixels", "100000", "--device", "cpu"), str(long), "256000x64")
+                                   "--max-pixels", "100000", "--device", "cpu"), str(long), "256000x64")
 
 
 def test_sentence_with_a_nul_or_a_lone_surrogate_is_refused(runs, tiny_store) -> None:
@@ -427,7 +428,7 @@ def test_sentence_with_a_nul_or_a_lone_surrogate_is_refused(runs, tiny_store) ->
     with pytest.raises(BadInputError, match=r"question 1: the sentence 'the r\\udce9d one' holds U\+DCE9"):
         grounder.which_many([("the red one", [[photos[0]], [photos[1]]]), ("the r\udce9d one", [photos, photos])])
     one_line_error(snare_feat_here("ask", runs["zero-shot"], "the r\udce9d one", "--object", photos[0], "--object",
-                              photos[1], "--device", "cpu"), "U+DCE9", "not encodable as UTF-8")
+                                   photos[1], "--device", "cpu"), "U+DCE9", "not encodable as UTF-8")
 
 
 def test_fifo_given_as_a_photo_is_refused_not_a_hang(runs, tiny_store, tmp_path: Path) -> None:
@@ -446,8 +447,8 @@ def test_fifo_given_as_a_photo_is_refused_not_a_hang(runs, tiny_store, tmp_path:
             grounder.which("the red one", [[good], [fifo]])
     assert object_photos(f"{tmp_path}/*.png") == [fifo] and object_photos(fifo) == [fifo]
     for spec in (fifo, f"{tmp_path}/*.png"):
-        one_line_error(snare_feat("ask", runs["zero-shot"], "the red one", "--object", good, "--object", spec,
-                                  "--device", "cpu", timeout=120), f"{fifo}: is a named pipe (FIFO)")
+        one_line_error(snare_feat_here("ask", runs["zero-shot"], "the red one", "--object", good, "--object", spec,
+                                       "--device", "cpu"), f"{fifo}: is a named pipe (FIFO)")
 
 
 def test_a_run_config_edited_to_name_another_group_is_refused(runs, tiny_store, tmp_path: Path) -> None:
@@ -467,7 +468,7 @@ def test_a_run_config_edited_to_name_another_group_is_refused(runs, tiny_store, 
     shots = tiny_store.screenshots
     ids = sorted(p.name for p in shots.iterdir())[:2]
     one_line_error(snare_feat_here("ask", run, "the red one", "--object", shots / ids[0], "--object", shots / ids[1],
-                              "--device", "cpu"),
+                                   "--device", "cpu"),
                    f"{run / 'best.pt'}: trained on encoder group {tiny_store.key}, but {run / 'config.json'} names "
                    f"{other}")
 
@@ -479,7 +480,7 @@ def test_show_into_a_folder_is_refused_naming_it(runs, tiny_store, tmp_path: Pat
     folder = tmp_path / "pictures"
     folder.mkdir()
     message = one_line_error(snare_feat_here("ask", runs["zero-shot"], "the red one", "--object", shots / ids[0],
-                                        "--object", shots / ids[1], "--show", folder, "--device", "cpu"),
+                                             "--object", shots / ids[1], "--show", folder, "--device", "cpu"),
                              f"{folder}: is a folder; the picture is one file")
     assert ".tmp-" not in message and not list(folder.iterdir())
 

@@ -111,8 +111,8 @@ def test_eval_split_test_points_at_the_labelled_test_file(tmp_path) -> None:
 
 def test_a_one_seed_sweep_says_one_run_instead_of_a_std_of_zero(tiny_store, tmp_path) -> None:
     result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
-                        tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu",
-                        "--seeds", "0-0", "--out", tmp_path / "sweep", "--no-progress", *SMALL_MAGIC_ARGS)
+                             tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu",
+                             "--seeds", "0-0", "--out", tmp_path / "sweep", "--no-progress", *SMALL_MAGIC_ARGS)
     assert result.returncode == 0, result.stderr
     (std,) = [line for line in result.stdout.splitlines() if line.startswith("std")]
     assert std.split() == ["std", "-", "(1", "run)"]
@@ -124,8 +124,8 @@ def test_train_json_keeps_stdout_for_the_result_and_epochs_in_percent(tiny_store
     import json
 
     result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
-                        tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--out",
-                        tmp_path / "run", *SMALL_MAGIC_ARGS, "--json")
+                             tiny_store.store_path, "--epochs", "1", "--warmup-steps", "5", "--device", "cpu", "--out",
+                             tmp_path / "run", *SMALL_MAGIC_ARGS, "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)  # the one line on stdout
     (line,) = [line for line in result.stderr.splitlines() if line.startswith("epoch 1/1")]

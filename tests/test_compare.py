@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SNARE, make_screenshots, one_line_error, snare_feat, tiny_spec
+from conftest import SNARE, make_screenshots, one_line_error, snare_feat, snare_feat_here, tiny_spec
 
 from snare_features.extract import ExtractConfig, run_extract
 from snare_features.legacy import import_legacy
@@ -84,7 +84,7 @@ def test_a_group_against_itself_is_identical(groups: Groups) -> None:
         assert result[part]["nonfinite"] == 0
     assert result["image"]["rows"] == len(groups.objects) * 8 and result["text_pooled"]["rows"] == len(groups.texts)
     assert result["record"] == [] and result["within_tolerance"] is True
-    cli = snare_feat("diff", groups.spec(groups.fp32), groups.spec(groups.fp32), "--tolerance", "0")
+    cli = snare_feat_here("diff", groups.spec(groups.fp32), groups.spec(groups.fp32), "--tolerance", "0")
     assert cli.returncode == 0, cli.stderr
     assert "record fields that differ: none" in cli.stdout and cli.stdout.rstrip().endswith("yes")
 
@@ -114,10 +114,10 @@ def test_bf16_differs_from_fp32_but_stays_close(groups: Groups) -> None:
     assert worst["max_abs_diff"] == float(np.abs(va - vb).max())
     assert f"{worst['object_id']} view {worst['view']}" in format_diff(result)
 
-    loose = snare_feat("diff", groups.spec(groups.fp32), groups.spec(groups.bf16), "--tolerance", "0.01")
+    loose = snare_feat_here("diff", groups.spec(groups.fp32), groups.spec(groups.bf16), "--tolerance", "0.01")
     assert loose.returncode == 0, loose.stderr
     assert "precision: fp32 | bf16" in loose.stdout
-    tight = snare_feat("diff", groups.spec(groups.fp32), groups.spec(groups.bf16), "--tolerance", "0", "--json")
+    tight = snare_feat_here("diff", groups.spec(groups.fp32), groups.spec(groups.bf16), "--tolerance", "0", "--json")
     assert tight.returncode == 1, tight.stderr
     parsed = json.loads(tight.stdout)  # only the JSON on stdout
     assert parsed["within_tolerance"] is False and parsed["tolerance"] == 0
@@ -142,7 +142,7 @@ def test_release_import_of_the_same_features_matches_within_float16_rounding(gro
     assert fields["weights_hash"][0] == a.attrs["weights_hash"] and fields["weights_hash"][1] is None
     assert {"precision", "pretrained", "model", "views", "text_tokens"} <= set(fields)
 
-    cli = snare_feat("diff", groups.spec(groups.fp32), f"file://{groups.release}")  # a URL without a key
+    cli = snare_feat_here("diff", groups.spec(groups.fp32), f"file://{groups.release}")  # a URL without a key
     assert cli.returncode == 0, cli.stderr
     assert "not compared: no token features" in cli.stdout and "source: (none) | SNARE release" in cli.stdout
 
@@ -188,7 +188,7 @@ def test_groups_that_cannot_be_compared_are_one_line_errors(groups: Groups) -> N
         ((a, str(base / "views.zarr")), ("no rows in common", "none in common")),
     ]
     for args, needles in cases:
-        result = snare_feat("diff", *args)
+        result = snare_feat_here("diff", *args)
         one_line_error(result, *needles)
         assert result.returncode == 2 and result.stdout == "", args
     with FeatureStore(groups.store).lock(groups.bf16):  # as a running extract holds it
@@ -221,7 +221,7 @@ def test_odd_attribute_values_are_reported_as_strict_json(groups: Groups, tmp_pa
     shutil.copytree(groups.release, copy)
     zarr.open_group(str(copy / "snare-release"), mode="r+", zarr_format=3).attrs["weights_hash"] = float("nan")
     metadata.drop(FeatureStore(copy, writable=True), "snare-release")  # readers read the group's own zarr.json
-    result = snare_feat("diff", groups.spec(groups.fp32), copy, "--json")
+    result = snare_feat_here("diff", groups.spec(groups.fp32), copy, "--json")
     assert result.returncode == 0, result.stderr
     fields = {r["field"]: r for r in json.loads(result.stdout, parse_constant=pytest.fail)["record"]}
     assert fields["weights_hash"]["b"] == "nan"

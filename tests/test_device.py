@@ -129,7 +129,7 @@ def test_one_device_parser_refuses_the_same_values_everywhere_at_parse_time(tiny
     extract_args = ["extract", "--screenshots", tiny_store.screenshots, "--annotations", tiny_store.val, "--store",
                     tmp_path / "s.zarr"]
     for args in (train_args, extract_args):
-        result = snare_feat(*args, "--device", device)
+        result = snare_feat_here(*args, "--device", device)
         assert result.returncode == 2 and forms in result.stderr, result.stderr
     assert not (tmp_path / "run").exists() and not (tmp_path / "s.zarr").exists()
     with pytest.raises(BadInputError, match=f"--device '{device}': choose {forms}$"):

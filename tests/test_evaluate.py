@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import SMALL_MAGIC, one_line_error, snare_feat
+from conftest import SMALL_MAGIC, one_line_error, snare_feat_here
 
 from cli.choices import PredictionFormat
 from magic_model.config import TrainConfig
@@ -72,9 +72,10 @@ def test_flat_predictions_stay_available_and_an_unknown_format_writes_nothing(on
     assert {f.value for f in PredictionFormat} == set(PREDICTION_FORMATS)
     rows = predict(one_run, tiny_store.test, tmp_path / "flat.json", format="flat")
     assert json.loads((tmp_path / "flat.json").read_text()) == rows and len(rows) == 100
-    result = snare_feat("predict", one_run, "--annotations", tiny_store.test, "--out", tmp_path / "x.json",
-                        "--format", "csv")
+    result = snare_feat_here("predict", one_run, "--annotations", tiny_store.test, "--out", tmp_path / "x.json",
+                             "--format", "csv")
     assert result.returncode == 2 and "csv" in result.stderr and not (tmp_path / "x.json").exists()
-    result = snare_feat("predict", one_run, "--annotations", tmp_path / "missing.json", "--out", tmp_path / "y.json")
+    result = snare_feat_here("predict", one_run, "--annotations", tmp_path / "missing.json", "--out",
+                             tmp_path / "y.json")
     one_line_error(result, "missing.json")
     assert not (tmp_path / "y.json").exists()

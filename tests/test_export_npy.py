@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_screenshots, one_line_error, snare_feat, snare_feat_here, tiny_spec
+from conftest import make_screenshots, one_line_error, snare_feat_here, tiny_spec
 
 from snare_features.errors import BadInputError
 from snare_features.extract import ExtractConfig, run_extract
@@ -110,8 +110,8 @@ def test_npy_export_holds_exactly_the_finished_good_rows(store: Store, tmp_path:
 
 def test_npy_export_normalises_rows_by_default_and_pads_shard_numbers(store: Store, tmp_path: Path) -> None:
     out = tmp_path / "emb"
-    result = snare_feat("export", "--store", store.path, "--format", "npy", "--out", out, "--rows-per-shard", "5",
-                        "--partial")
+    result = snare_feat_here("export", "--store", store.path, "--format", "npy", "--out", out, "--rows-per-shard", "5",
+                             "--partial")
     assert result.returncode == 0, result.stderr
     group = FeatureStore(store.path).group()
     names = sorted(p.name for p in (out / "img_emb").iterdir())
@@ -158,7 +158,8 @@ def test_npy_export_refuses_what_it_must_not_write(store: Store, tmp_path: Path)
     assert not out.exists()
     empty = tmp_path / "empty"
     empty.mkdir()  # an empty folder is filled
-    assert snare_feat("export", "--store", store.path, "--format", "npy", "--out", empty, "--partial").returncode == 0
+    partial = snare_feat_here("export", "--store", store.path, "--format", "npy", "--out", empty, "--partial")
+    assert partial.returncode == 0, partial.stderr
     assert (empty / "img_emb").is_dir() and (empty / "export.json").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "full"]  # no temporary folder left
 
@@ -202,10 +203,10 @@ def test_the_temporary_folder_of_a_killed_export_is_removed_by_the_next(store: S
 
 def test_export_format_and_npy_options_are_checked_when_parsed(store: Store, tmp_path: Path) -> None:
     out = tmp_path / "x"
-    result = snare_feat("export", "--store", store.path, "--format", "parquet", "--out", out)
+    result = snare_feat_here("export", "--store", store.path, "--format", "parquet", "--out", out)
     assert result.returncode == 2 and "'parquet' is not one of" in result.stderr and "'npy'" in result.stderr
     one_line_error(snare_feat_here("export", "--store", store.path, "--format", "h5", "--out", out, "--rows-per-shard",
-                              "3"), "--rows-per-shard", "--format npy")
-    result = snare_feat("export", "--store", store.path, "--format", "npy", "--out", out, "--rows-per-shard", "0")
+                                   "3"), "--rows-per-shard", "--format npy")
+    result = snare_feat_here("export", "--store", store.path, "--format", "npy", "--out", out, "--rows-per-shard", "0")
     assert result.returncode == 2 and "--rows-per-shard" in result.stderr
     assert not out.exists()

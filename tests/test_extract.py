@@ -142,15 +142,13 @@ def test_retry_bad_encodes_the_fixed_objects_and_leaves_every_other_unit_as_it_i
     """A bad object stayed bad: after its file was fixed only --force (every unit) re-encoded it. --retry-bad
     replaces only the units holding bad rows: the fixed object is encoded, as a clean run would, every other unit
     keeps its marker, a rerun does nothing, and one still bad stays recorded (with --skip-bad)."""
-    from conftest import snare_feat
-
     cfg = config(tmp_path, skip_bad=True)
     make_screenshots(tmp_path / "shots", IDS)
     good_file = (tmp_path / "shots" / IDS[6] / f"{IDS[6]}-9.png").read_bytes()
     (tmp_path / "shots" / IDS[6] / f"{IDS[6]}-9.png").write_bytes(b"not a png")
     (tmp_path / "shots" / IDS[17] / f"{IDS[17]}-8.png").write_bytes(b"not a png either")
     assert set(run_extract(cfg).bad) == {IDS[6], IDS[17]}
-    info = snare_feat("info", "--store", cfg.store)
+    info = snare_feat_here("info", "--store", cfg.store)
     assert "--retry-bad" in info.stdout and "2 bad object(s)" in info.stdout
     markers_before = {p.name: p.read_bytes() for p in unit_markers(Path(cfg.store), "object")}
     (tmp_path / "shots" / IDS[6] / f"{IDS[6]}-9.png").write_bytes(good_file)  # fixed; IDS[17] still bad
@@ -184,7 +182,7 @@ def test_view_resized_past_the_pixel_limit_is_one_line_or_skipped_as_bad(tmp_pat
     args = ("extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--store", store,
             "--model", TINY_CONFIG, "--pretrained", "none", "--workers", "0", "--max-pixels", "100000")
     one_line_error(snare_feat_here(*args), f"{long}: image is 4000x1", "256000x64", "--max-pixels")
-    skipped = snare_feat(*args, "--skip-bad")
+    skipped = snare_feat_here(*args, "--skip-bad")
     assert skipped.returncode == 0, skipped.stderr
     assert set(FeatureStore(store).group().bad()) == {IDS[3]}
 
@@ -207,7 +205,7 @@ def test_text_a_store_cannot_keep_is_refused_before_anything_is_written(tmp_path
     assert after == before
     assert verify_store(FeatureStore(cfg.store)) == []
     one_line_error(snare_feat_here("extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0],
-                              "--store", cfg.store, "--model", TINY_CONFIG, "--pretrained", "none"), "entry 23")
+                                   "--store", cfg.store, "--model", TINY_CONFIG, "--pretrained", "none"), "entry 23")
 
 
 @pytest.mark.parametrize("layout", ["screenshots", "views-dir"])
@@ -402,7 +400,7 @@ def test_verify_copes_with_a_unit_of_bad_rows_only(tmp_path: Path) -> None:
     summary = run_extract(config(tmp_path, skip_bad=True))
     assert set(summary.bad) == set(IDS[4:8])
     assert verify_store(FeatureStore(cfg.store)) == []
-    assert snare_feat("verify", "--store", cfg.store).returncode == 0
+    assert snare_feat_here("verify", "--store", cfg.store).returncode == 0
 
 
 def test_a_read_only_store_serves_a_rerun_and_refuses_writes_in_one_line(tmp_path: Path) -> None:
@@ -434,7 +432,7 @@ def test_nonsense_extract_sizes_are_refused_while_parsing(tmp_path: Path) -> Non
     make_screenshots(tmp_path / "shots", IDS[:3])
     args = ["extract", "--screenshots", tmp_path / "shots", "--store", tmp_path / "s.zarr", *TINY[:4]]
     for option in (["--batch-size", "0"], ["--batch-size", "-5"], ["--workers", "-1"], ["--max-pixels", "0"]):
-        result = snare_feat(*args, *option)
+        result = snare_feat_here(*args, *option)
         assert result.returncode == 2 and option[0] in result.stderr, result.stderr
     with pytest.raises(BadInputError, match="--batch-size"):
         ExtractConfig(batch_size=0)
@@ -446,19 +444,19 @@ def test_three_object_entries_are_refused_by_extract_as_by_train(tmp_path: Path)
     ann = tmp_path / "ann.json"
     ann.write_text(json.dumps([{"annotation": "the third", "objects": IDS[:3], "ans": 2, "visual": True}]))
     one_line_error(snare_feat_here("extract", "--screenshots", tmp_path / "shots", "--annotations", ann, "--store",
-                              tmp_path / "s.zarr", *TINY), str(ann), "entry 0", "lists 3 objects")
+                                   tmp_path / "s.zarr", *TINY), str(ann), "entry 0", "lists 3 objects")
     assert not (tmp_path / "s.zarr").exists()
 
 
 def test_bad_views_leave_no_empty_group(tmp_path: Path) -> None:
     make_screenshots(tmp_path / "shots", IDS[:3])
     one_line_error(snare_feat_here("extract", "--screenshots", tmp_path / "shots", "--views", "99", "--store",
-                              tmp_path / "s.zarr", *TINY), "--views", "0..13")
+                                   tmp_path / "s.zarr", *TINY), "--views", "0..13")
     folder = tmp_path / "folder"
     for object_id in IDS[:3]:
         shutil.copytree(tmp_path / "shots" / object_id, folder / object_id)
     one_line_error(snare_feat_here("extract", "--views-dir", folder, "--views", "20", "--store", tmp_path / "s.zarr",
-                              *TINY), "view 20 was asked for")
+                                   *TINY), "view 20 was asked for")
     assert not (tmp_path / "s.zarr").exists() or FeatureStore(tmp_path / "s.zarr").keys() == []
 
 
@@ -608,7 +606,7 @@ def test_each_run_records_the_device_it_encoded_on_and_info_shows_the_totals(tmp
     assert [e["devices"] for e in group.attrs["extractions"]] == [{here: {"objects": 10, "texts": 9}},
                                                                   {here: {"objects": 14, "texts": 14}}]
     assert describe_group(group)["extracted_on"] == {here: {"objects": 24, "texts": 23}}
-    out = snare_feat("info", "--store", str(tmp_path / "s.zarr"))
+    out = snare_feat_here("info", "--store", str(tmp_path / "s.zarr"))
     assert out.returncode == 0 and f"extracted on: {here}: 24 objects, 23 texts" in out.stdout
 
 

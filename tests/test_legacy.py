@@ -10,7 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import one_line_error, snare_feat, snare_feat_here
+from conftest import one_line_error, snare_feat_here
 from PIL import Image, ImageDraw
 
 from snare_features.encoders import EncoderSpec
@@ -147,7 +147,7 @@ def test_langfeat_key_a_store_cannot_keep_is_refused_before_writing(tmp_path: Pa
 
 
 def test_a_float16_overflow_names_the_key_leaves_no_group_and_float32_imports_it(tmp_path: Path) -> None:
-    from conftest import one_line_error, snare_feat
+    from conftest import one_line_error
 
     ids = object_ids(40)
     path = tmp_path / "frames.json.gz"
@@ -163,7 +163,8 @@ def test_a_float16_overflow_names_the_key_leaves_no_group_and_float32_imports_it
     write_frames(tmp_path / "fine.json.gz", ids[:3])
     with pytest.raises(BadInputError, match=r"lang\.json\.gz: key 'huge one'.*overflows float16"):
         import_legacy(str(store), tmp_path / "fine.json.gz", lang, "rel")
-    result = snare_feat("import-legacy", "--frames", path, "--langfeat", lang, "--store", store, "--dtype", "float32")
+    result = snare_feat_here("import-legacy", "--frames", path, "--langfeat", lang, "--store", store, "--dtype",
+                             "float32")
     assert result.returncode == 0, result.stderr
     group = FeatureStore(store).group("snare-release-vit32")
     assert group.attrs["dtype"] == "float32" and group.read_images([ids[37]])[0, 2, 3] == 1e5
@@ -180,7 +181,7 @@ def test_object_ids_that_extract_refuses_are_refused(tmp_path: Path, bad_id: str
 
 
 def test_an_interrupted_import_says_to_rerun_import_legacy(tmp_path: Path) -> None:
-    from conftest import snare_feat, unit_markers
+    from conftest import unit_markers
 
     path = tmp_path / "frames.json.gz"
     write_frames(path, object_ids(40))
@@ -188,9 +189,9 @@ def test_an_interrupted_import_says_to_rerun_import_legacy(tmp_path: Path) -> No
     import_legacy(str(store), path, None, "rel")
     unit_markers(store, "object")[-1].unlink()  # as a kill before the last unit's marker leaves it
     again = "rerun snare-feat import-legacy --name rel"
-    verify = snare_feat("verify", "--store", store)
+    verify = snare_feat_here("verify", "--store", store)
     assert verify.returncode == 1 and again in verify.stdout and "rerun extract" not in verify.stdout
-    info = snare_feat("info", "--store", store)
+    info = snare_feat_here("info", "--store", store)
     assert info.returncode == 0 and f"INCOMPLETE ({again}" in info.stdout, info.stdout
     summary = import_legacy(str(store), path, None, "rel")
     assert summary["objects_imported"] == 40 - summary["objects_skipped"] > 0
@@ -318,12 +319,12 @@ def test_export_of_a_group_being_written_or_incomplete_is_refused_or_marked(tmp_
     next(Path(cfg.store).glob("_units/*/object/0000003.json")).unlink()  # an interrupted run's unit
     one_line_error(snare_feat_here("export", "--store", cfg.store, "--out", out), "incomplete", "--partial")
     assert not out.exists()
-    result = snare_feat("export", "--store", cfg.store, "--out", out, "--partial")
+    result = snare_feat_here("export", "--store", cfg.store, "--out", out, "--partial")
     assert result.returncode == 0, result.stderr
     with h5py.File(out) as h5:
         assert h5.attrs["complete"] == False  # noqa: E712 (numpy bool)
         assert len(h5["object_id"]) == 20
     run_extract(cfg)
-    assert snare_feat("export", "--store", cfg.store, "--out", out).returncode == 0
+    assert snare_feat_here("export", "--store", cfg.store, "--out", out).returncode == 0
     with h5py.File(out) as h5:
         assert h5.attrs["complete"] == True and len(h5["object_id"]) == 24  # noqa: E712

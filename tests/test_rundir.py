@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SMALL_MAGIC_ARGS, SNARE_FEAT, one_line_error, snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC_ARGS, SNARE_FEAT, one_line_error, snare_feat_here
 
 from magic_model.rundir import CHECKPOINT_FORMAT, read_metrics
 from magic_model.train import resume
@@ -55,7 +55,7 @@ def test_own_checkpoints_load_with_weights_only(trained_run) -> None:
     for name in ("best.pt", "last.pt"):
         state = torch.load(trained_run / name, weights_only=True)
         assert state["format"] == CHECKPOINT_FORMAT and "model" in state
-    assert snare_feat("eval", trained_run).returncode == 0
+    assert snare_feat_here("eval", trained_run).returncode == 0
 
 
 # -- one writer per run directory -------------------------------------------------------------------------
@@ -75,7 +75,7 @@ def test_a_second_writer_of_a_run_directory_is_refused_and_a_dead_ones_lock_take
     first.send_signal(signal.SIGKILL)
     first.wait()
     target = len(read_metrics(run)) + 1
-    result = snare_feat("train", "--resume", run, "--no-progress", "--epochs", target)  # takes the stale lock over
+    result = snare_feat_here("train", "--resume", run, "--no-progress", "--epochs", target)  # takes the stale lock over
     assert result.returncode == 0, result.stderr
     epochs = [m["epoch"] for m in read_metrics(run)]
     assert epochs == list(range(1, target + 1))  # every epoch once, none twice

@@ -123,12 +123,12 @@ def test_runs_side_by_side_on_too_few_cores_are_warned_about() -> None:
 def test_sweeps_studies_and_extraction_hand_the_device_and_gpus_to_their_workers() -> None:
     """`--parallel N --gpus 0,2` reaches the workers' environments through the mapper; a malformed --gpus is a
     usage error before anything starts."""
-    from conftest import snare_feat
+    from conftest import snare_feat_here
 
     mapper = cluster.runs_mapper(None, 2, "seeds", "cuda", [0, 2])
     assert (mapper.cluster, mapper.device, mapper.gpus) == ("local:2", "cuda", [0, 2])
     assert cluster.runs_mapper(None, None, "seeds", "auto", None) is map
     for command in (("train", "--val", "v.json"), ("study", "--train", "t.json", "--val", "v.json"),
                     ("extract", "--screenshots", "s")):
-        result = snare_feat(*command, "--gpus", "0,x")
+        result = snare_feat_here(*command, "--gpus", "0,x")
         assert result.returncode == 2 and "--gpus" in result.stderr, result.stderr

@@ -26,7 +26,6 @@ from conftest import (
     TINY_CONFIG,
     make_screenshots,
     one_line_error,
-    snare_feat,
     snare_feat_here,
     tiny_spec,
     unit_markers,
@@ -287,7 +286,7 @@ def test_encoder_record_resolves_from_another_directory_and_refuses_a_wrong_file
     annotations(work / "a.json", IDS[:6])
     common = ["--model", "cfg/tiny-clip.json", "--pretrained", "weights/w.pt", "--workers", "0", "--dtype", "float32"]
     result = snare_feat_here("extract", "--screenshots", "shots", "--annotations", "a.json", "--store", "s.zarr",
-                        *common, "--json", cwd=work)
+                             *common, "--json", cwd=work)
     assert result.returncode == 0, result.stderr
     key = json.loads(result.stdout.splitlines()[-1])["encoder_key"]
     store = str(work / "s.zarr")
@@ -357,12 +356,12 @@ def test_copy_killed_mid_way_resumes_by_unit_and_verifies(tmp_path: Path) -> Non
     plain = no_warnings_open(str(dst), key)
     assert int(plain.object_valid.values.sum()) == 12
 
-    result = snare_feat("copy", src, f"file://{dst}", "--json")
+    result = snare_feat_here("copy", src, f"file://{dst}", "--json")
     assert result.returncode == 0, result.stderr
     (summary,) = json.loads(result.stdout.splitlines()[-1])
     assert (summary["object_units_copied"], summary["object_units_skipped"]) == (3, 3)
     assert summary["text_units_copied"] == 2 and summary["problems"] == []
-    assert snare_feat("verify", "--store", dst).returncode == 0
+    assert snare_feat_here("verify", "--store", dst).returncode == 0
     a, b = open_dataset(src), open_dataset(dst)
     xr.testing.assert_equal(a.drop_attrs(), b.drop_attrs())
     assert {k: v for k, v in a.attrs.items() if k != "store"} == {k: v for k, v in b.attrs.items() if k != "store"}
@@ -382,7 +381,7 @@ def test_rm_is_refused_under_a_lock_then_removes_the_group(tmp_path: Path) -> No
     with store.lock(key):  # a live writer (this process) holds the group
         one_line_error(snare_feat_here("rm", "--encoder", key, "--store", cfg.store), key, "being written by pid")
     one_line_error(snare_feat_here("rm", "--encoder", "nope", "--store", cfg.store), "no encoder group 'nope'")
-    result = snare_feat("rm", "--encoder", key, "--store", cfg.store)
+    result = snare_feat_here("rm", "--encoder", key, "--store", cfg.store)
     assert result.returncode == 0, result.stderr
     reader = FeatureStore(cfg.store)
     assert reader.keys() == [other] == FeatureStore(cfg.store, writable=True).keys(fresh=True)
@@ -429,7 +428,7 @@ def test_a_store_written_before_opens_as_today_and_upgrade_adds_what_it_lacks(tm
     assert not old.consolidated and not old.group().has_validity()
     assert verify_store(old) == [] and len(notes(old)) == 2
     xr.testing.assert_identical(open_dataset(cfg.store).drop_attrs(), before.drop_attrs())
-    result = snare_feat("verify", "--store", cfg.store)
+    result = snare_feat_here("verify", "--store", cfg.store)
     assert result.returncode == 0 and "note:" in result.stdout and "--upgrade" in result.stdout, result.stdout
     # An extract into the old group adds the validity arrays from the markers, then its own rows.
     run_extract(config(tmp_path, IDS[:16], name="more.json"))
@@ -456,7 +455,7 @@ def test_copy_verify_and_export_refuse_a_finished_unit_with_a_missing_or_damaged
     else:
         chunk.write_bytes(chunk.read_bytes()[:-7])
     named = f"{key}: text_tokens: text unit 0: chunk {key}/text_tokens/c/0/0/0"
-    result = snare_feat("verify", "--store", src)
+    result = snare_feat_here("verify", "--store", src)
     assert result.returncode == 1 and named in result.stdout, result.stdout
     one_line_error(snare_feat_here("copy", src, dst), named)
     assert not markers(dst, "text")  # the destination's unit is not marked finished with the hole in it
@@ -518,19 +517,19 @@ def test_a_group_half_removed_by_an_older_rm_is_named_and_rm_finishes_it(tmp_pat
 
 def check_half_removed(tmp_path: Path, store: Path, key: str, other: str, cfg: ExtractConfig) -> None:
     finish = f"snare-feat rm --encoder {key}"
-    info = snare_feat("info", "--store", store, "--json")
+    info = snare_feat_here("info", "--store", store, "--json")
     assert info.returncode == 0 and [g["key"] for g in json.loads(info.stdout)] == [other], info.stderr
-    verify = snare_feat("verify", "--store", store)
+    verify = snare_feat_here("verify", "--store", store)
     assert verify.returncode == 1 and f"group {key} is half removed" in verify.stdout and finish in verify.stdout
     one_line_error(snare_feat_here("export", "--store", store, "--encoder", key, "--out", tmp_path / "x.h5"), finish)
     args = ["--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--model", TINY_CONFIG,
             "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--store", store]
     one_line_error(snare_feat_here("extract", *args), "half removed", finish)
-    result = snare_feat("rm", "--encoder", key, "--store", store)
+    result = snare_feat_here("rm", "--encoder", key, "--store", store)
     assert result.returncode == 0, result.stderr
     assert FeatureStore(store).keys() == [other] and verify_store(FeatureStore(store)) == []
     assert not (store / key).exists() and not (store / "_units" / key).exists()
-    assert snare_feat("extract", *args).returncode == 0
+    assert snare_feat_here("extract", *args).returncode == 0
     assert sorted(FeatureStore(store).keys()) == sorted([key, other]) and verify_store(FeatureStore(store)) == []
 
 
@@ -568,7 +567,7 @@ def test_copy_holds_the_source_lock_so_extract_force_and_rm_wait_for_it(tmp_path
     assert summary["object_units_copied"] == 6 and summary["problems"] == []
     assert verify_store(FeatureStore(dst)) == [] and FeatureStore(dst).group().rows("object") == \
         FeatureStore(src).group().rows("object")
-    assert snare_feat("rm", "--encoder", key, "--store", src).returncode == 0  # the lock went with the copy
+    assert snare_feat_here("rm", "--encoder", key, "--store", src).returncode == 0  # the lock went with the copy
 
 
 def test_writing_through_a_caching_file_system_is_refused_before_anything_is_written(tmp_path: Path) -> None:

@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from conftest import SMALL_MAGIC, SMALL_MAGIC_ARGS, snare_feat, snare_feat_here
+from conftest import SMALL_MAGIC, SMALL_MAGIC_ARGS, snare_feat_here
 from PIL import Image
 from scipy import stats
 
@@ -73,8 +73,8 @@ def test_study_table_json_and_figure(tiny_store, tmp_path: Path) -> None:
 
     mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "study").glob("*/seed-*/last.pt")}
     again = snare_feat_here("study", "--train", folds / "train.json", "--val", folds / "val.json", "--store",
-                       tiny_store.store_path, "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5",
-                       "--views", "2", "--out", tmp_path / "study", *SMALL_MAGIC_ARGS)  # re-reads the runs
+                            tiny_store.store_path, "--seeds", "0-1", "--epochs", "1", "--warmup-steps", "5",
+                            "--views", "2", "--out", tmp_path / "study", *SMALL_MAGIC_ARGS)  # re-reads the runs
     assert again.returncode == 0, again.stderr
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes and "match-2v" in again.stdout
 
@@ -145,8 +145,8 @@ def test_a_study_into_a_folder_that_is_not_ours_is_refused(tiny_store, tmp_path:
     theirs = tmp_path / "theirs"
     theirs.mkdir()
     (theirs / "notes.txt").write_text("a user's notes")
-    result = snare_feat("study", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
-                        tiny_store.store_path, "--seeds", "0-0", "--epochs", "1", "--views", "", "--out", theirs)
+    result = snare_feat_here("study", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                             tiny_store.store_path, "--seeds", "0-0", "--epochs", "1", "--views", "", "--out", theirs)
     assert result.returncode == 1 and result.stderr.strip().splitlines() == [
         f"error: {theirs}: not empty and not made by snare-feat (no .snare-feat.json in it), so a study is not "
         "written there (nothing in it is replaced or removed); give a new or empty folder"]

@@ -129,7 +129,7 @@ def test_train_into_a_folder_that_is_not_a_run_of_ours_is_refused_and_nothing_is
     hidden = folder / ".notes.tmp-999999999-1.txt"
     hidden.write_text("a user's notes")
     one_line_error(snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
-                              tiny_store.store_path, "--epochs", "1", "--no-progress", "--out", folder),
+                                   tiny_store.store_path, "--epochs", "1", "--no-progress", "--out", folder),
                    f"{folder}: not empty and not made by snare-feat")
     assert sorted(p.name for p in folder.iterdir()) == [".notes.tmp-999999999-1.txt", "best.pt"]
     assert (folder / "best.pt").read_bytes() == b"a user's weights" and hidden.read_text() == "a user's notes"
@@ -374,8 +374,8 @@ def test_nan_features_are_named_before_training(tiny_store, tmp_path: Path) -> N
     zarr.open_array(f"{store}/{group.key}/image", mode="r+")[row, 2] = np.nan
     with pytest.raises(BadInputError, match=f"non-finite features.*'{victim}'"):
         train(config(tiny_store, tmp_path / "run", store=str(store)), progress=False)
-    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", store,
-                        "--epochs", "1", "--out", tmp_path / "cli-run", "--no-progress")
+    result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", store,
+                             "--epochs", "1", "--out", tmp_path / "cli-run", "--no-progress")
     one_line_error(result, "NaN/inf", victim)
 
 
@@ -385,15 +385,15 @@ def test_a_non_finite_loss_stops_training_at_that_step(tiny_store, tmp_path: Pat
     with pytest.raises(TrainingError, match=r"training loss is (nan|inf) at step \d+ \(epoch 1"):
         train(config(tiny_store, tmp_path / "run", lr=1e6, warmup_steps=0), progress=False)
     assert read_metrics(tmp_path / "run") == []  # no NaN epoch was logged or checkpointed
-    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
-                        tiny_store.store_path, "--epochs", "2", "--lr", "1e6", "--warmup-steps", "0",
-                        "--out", tmp_path / "cli-run", "--no-progress", *SMALL_MAGIC_ARGS)
+    result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                             tiny_store.store_path, "--epochs", "2", "--lr", "1e6", "--warmup-steps", "0",
+                             "--out", tmp_path / "cli-run", "--no-progress", *SMALL_MAGIC_ARGS)
     one_line_error(result, "training loss is", "at step")
 
 
 def test_a_nan_lr_is_refused_before_a_run_folder_is_made(tiny_store, tmp_path: Path) -> None:
-    result = snare_feat("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
-                        tiny_store.store_path, "--lr", "nan", "--out", tmp_path / "nan-run")
+    result = snare_feat_here("train", "--train", tiny_store.train, "--val", tiny_store.val, "--store",
+                             tiny_store.store_path, "--lr", "nan", "--out", tmp_path / "nan-run")
     one_line_error(result, "--lr nan")
     assert not (tmp_path / "nan-run").exists()
 
@@ -401,7 +401,7 @@ def test_a_nan_lr_is_refused_before_a_run_folder_is_made(tiny_store, tmp_path: P
 def test_zero_epochs_and_nonsense_sizes_are_refused_up_front(tiny_store, tmp_path: Path) -> None:
     common = ["train", "--train", tiny_store.train, "--val", tiny_store.val, "--store", tiny_store.store_path]
     for option in (["--epochs", "0"], ["--batch-size", "0"], ["--batch-size", "-5"], ["--views", "0"]):
-        result = snare_feat(*common, *option, "--out", tmp_path / "run")
+        result = snare_feat_here(*common, *option, "--out", tmp_path / "run")
         assert result.returncode == 2 and option[0] in result.stderr, result.stderr
     with pytest.raises(BadInputError, match="at least 1 epoch"):
         train(config(tiny_store, tmp_path / "run", epochs=0), progress=False)
