@@ -10,6 +10,23 @@ from dataclasses import dataclass, field
 
 from snare_features.errors import BadInputError
 
+# Bounds on what `--set` may build: beyond them a typo (width=100000000, layers=10**6) would fill memory or spend
+# hours building Python objects before a one-line error could say so.
+MAX_PARAMETERS = 1_000_000_000  # about 670x the authors' MAGiC
+MAX_LAYERS = 1_000
+
+
+def _linear(inputs: int, outputs: int) -> int:
+    return inputs * outputs + outputs
+
+
+def _check_size(title: str, parameters: int, layers: int, hint: str) -> None:
+    if layers > MAX_LAYERS:
+        raise BadInputError(f"{title} with {layers:,} layers: more than {MAX_LAYERS:,}; check {hint}")
+    if parameters > MAX_PARAMETERS:
+        raise BadInputError(f"{title} would have {parameters:.1e} parameters (limit {MAX_PARAMETERS:.0e}); "
+                            f"check {hint}")
+
 
 def _fraction(owner: object, *names: str) -> None:
     for name in names:
@@ -44,6 +61,15 @@ class MagicConfig:
         _fraction(self, "dropout", "view_mask", "lang_mask")
         if self.width % self.heads:  # torch's attention would stop on an assert deep in the model's build
             raise BadInputError(f"width = {self.width} and heads = {self.heads}: width must be a multiple of heads")
+        _check_size("MAGiC", self.parameters(), self.layers, "width, layers, feedforward, head_hidden")
+
+    def parameters(self) -> int:
+        """Trainable parameters of the model this config builds (1,485,313 at the defaults), without building it."""
+        w, f = self.width, self.feedforward
+        layer = _linear(w, 3 * w) + _linear(w, w) + _linear(w, f) + _linear(f, w) + 2 * 2 * w  # attention, FFN, norms
+        projections = _linear(self.image_dim, w) + _linear(self.text_width, w) + 2 * 2 * w  # Linear, LayerNorm each
+        head = _linear(w, self.head_hidden) + _linear(self.head_hidden, 1)
+        return projections + self.n_token_types * w + self.layers * layer + 2 * w + head
 
 
 @dataclass(frozen=True)
@@ -57,6 +83,12 @@ class MatchConfig:
 
     def __post_init__(self) -> None:
         _fraction(self, "dropout")
+        _check_size("MATCH", self.parameters(), len(self.hidden), "hidden")
+
+    def parameters(self) -> int:
+        """Trainable parameters of the scoring MLP, without building it."""
+        sizes = [self.image_dim + self.embed_dim, *self.hidden, 1]
+        return sum(_linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True))
 
 
 @dataclass(frozen=True)

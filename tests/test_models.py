@@ -57,6 +57,28 @@ def test_default_magic_parameter_count() -> None:
     assert n_parameters(m) == 1_485_313
 
 
+@pytest.mark.parametrize("options", [{}, {"width": 64, "heads": 4, "feedforward": 96, "head_hidden": 32, "layers": 2},
+                                     {"layers": 5, "n_token_types": 2, "view_context": False}])
+def test_a_configs_parameter_count_is_known_before_the_model_is_built(options: dict) -> None:
+    """What `--set` bounds (hparams.MAX_PARAMETERS) is counted from the config alone; it is the built model's."""
+    config = MagicConfig(image_dim=DI, text_width=W, **options)
+    assert config.parameters() == n_parameters(Magic(config))
+    for hidden in ((512, 256), (), (7, 5, 3)):
+        match = MatchConfig(image_dim=DI, embed_dim=E, hidden=hidden)
+        assert match.parameters() == n_parameters(Match(match))
+
+
+@pytest.mark.parametrize(("build", "message"), [
+    (lambda: MagicConfig(width=100_000_000), "MAGiC would have 1.2e+17 parameters (limit 1e+09); check width"),
+    (lambda: MagicConfig(layers=1_000_000), "MAGiC with 1,000,000 layers: more than 1,000"),
+    (lambda: MatchConfig(hidden=(1_000_000, 1_000_000)), "MATCH would have 1.0e+12 parameters"),
+    (lambda: MatchConfig(hidden=(8,) * 5000), "MATCH with 5,000 layers: more than 1,000; check hidden"),
+])
+def test_a_config_too_large_to_build_is_refused_before_anything_is_allocated(build, message: str) -> None:
+    with pytest.raises(BadInputError, match=message.replace("+", r"\+").replace("(", r"\(").replace(")", r"\)")):
+        build()
+
+
 @pytest.mark.parametrize("name", VARIANTS)
 def test_swapping_objects_swaps_logits(name: str) -> None:
     m, (img, tok, pad, pooled) = model(name), inputs()

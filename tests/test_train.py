@@ -294,6 +294,8 @@ def test_model_options_set_by_name_build_that_model_and_a_resume_keeps_them(tiny
     (["--set", "width=60"], "width = 60 and heads = 8: width must be a multiple of heads"),
     (["--set", "dropout=0.2", "--dropout", "0.3"], "--set dropout: that option has its own flag, given too"),
     (["--set", "view_mask=1.5"], "view_mask = 1.5: must be in [0, 1)"),
+    (["--set", "width=100000000"], "MAGiC would have 1.2e+17 parameters (limit 1e+09); check width"),
+    (["--model", "match", "--set", "hidden=[1000000, 1000000]"], "MATCH would have 1.0e+12 parameters"),
 ])
 def test_a_bad_model_setting_is_one_line_before_a_run_folder_is_made(tiny_store, tmp_path: Path, setting: list[str],
                                                                       message: str) -> None:
