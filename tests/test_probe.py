@@ -61,6 +61,24 @@ def test_the_probe_sees_a_part_from_the_views_that_show_it_and_chance_from_the_o
     assert rows[SHOWN]["accuracy"] > rows[HIDDEN]["accuracy"] + 0.3
 
 
+def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_category() -> None:
+    """Features that carry the count in a channel of each category's own: the probe reads it for the held-out
+    objects of categories it was fitted on and not for the unseen category's, whose channel it never saw."""
+    objects, _ = make_benchmark(320, seed=0)
+    records = {o.object_id: {"split": o.split, "family": o.family, **vars(o.attrs)} for o in objects}
+    ids = list(records)
+    categories = sorted({r["category"] for r in records.values()})
+    rng = np.random.default_rng(0)
+    features = 0.05 * rng.standard_normal((len(ids), 8, len(categories)))
+    for n, i in enumerate(ids):
+        features[n, :, categories.index(records[i]["category"])] += records[i]["count"]
+    rows = by_name(image_probes(records, features, ids))
+    seen, unseen = rows["image: count, categories in train"], rows["image: count, categories not in train"]
+    table = format_probes(list(rows.values()))
+    assert seen["n"] + unseen["n"] == rows["image: count"]["n"] and unseen["n"] > 0, table
+    assert seen["accuracy"] >= 0.95 and unseen["accuracy"] <= 0.5, table
+
+
 def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_model(demo: dict) -> None:
     """The store group records the warm-up (a stand-in, its steps, objectives and seed), as does the file beside
     its checkpoint; the checkpoint is weights only (loads with weights_only=True), without the auxiliary heads."""

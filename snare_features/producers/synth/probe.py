@@ -4,8 +4,9 @@ stand-in encoder (a model can only ground a word the encoder kept).
 Each probe is an L2 logistic regression fitted on train objects (or train descriptions) and scored on the held-out
 (val and test) ones:
 
-- images, views averaged (as MATCH sees an object): colour, the part, the one-sided part, the exact count; pairs of
-  one family (the difference of their features): which is taller, wider, has more parts;
+- images, views averaged (as MATCH sees an object): colour, the part, the one-sided part, the exact count (also
+  split into held-out objects of categories the train objects hold and of the unseen one); pairs of one family
+  (the difference of their features): which is taller, wider, has more parts;
 - images, one view at a time: the one-sided part at every view position, and summarised over the views that show it
   (``SIDE_SHOWN_IN``) and those that hide it (``SIDE_HIDDEN_IN``): a feature that carries the part only where it is
   visible is what the paper's view context needs;
@@ -108,6 +109,7 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
     family = np.array([objects[i]["family"] for i in ids])
     rows = [score(f"image: {a}", pooled, np.array([str(objects[i][a]) for i in ids]), held, family)
             for a in ("colour", "part", "side", "count")]
+    rows += count_by_category(objects, pooled, ids, held, family)
     attrs = {i: Attrs(**{k: objects[i][k] for k in Attrs.__dataclass_fields__}) for i in ids}
     row = {i: k for k, i in enumerate(ids)}
     for attribute in ("height", "width", "count"):
@@ -127,6 +129,18 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
         positions = [k for k, v in enumerate(views) if v in chosen]
         rows.append(summary_row(f"{name} (view {', '.join(map(str, positions))})", [per_view[k] for k in positions]))
     return rows + per_view
+
+
+def count_by_category(objects: dict[str, dict], pooled: np.ndarray, ids: list[str], held: np.ndarray,
+                      family: np.ndarray) -> list[dict[str, Any]]:
+    """The exact count split into held-out objects of categories the probe's train objects hold and of those they
+    lack (the benchmark's unseen category): a probe fitted without a category must carry its count over from
+    others, which says how category-invariant the count is, not only whether the features hold it."""
+    category = np.array([objects[i]["category"] for i in ids])
+    seen = np.isin(category, category[~held])
+    count = np.array([str(objects[i]["count"]) for i in ids])
+    return [score(f"image: count, {name}", pooled[keep], count[keep], held[keep], family[keep])
+            for name, keep in (("categories in train", ~held | seen), ("categories not in train", ~held | ~seen))]
 
 
 def text_labels(kind: str, target: dict, other: dict) -> str | None:
