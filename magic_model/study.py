@@ -102,9 +102,10 @@ class StudyConfig:
         out = Path(self.base.out)
         runs = []
         for variant in self.variants():
-            shared = {k: v for k, v in self.base.options.items() if k in model_entry(variant.model).option_names}
+            entry = model_entry(variant.model)
+            shared = {k: v for k, v in self.base.options.items() if k in entry.option_names}
             base = replace(self.base, model=variant.model, options=shared | variant.options, views=variant.views,
-                           warmup_steps=self.base.warmup_steps if model_entry(variant.model).warms_up else None)
+                           warmup_steps=self.base.warmup_steps if entry.warms_up else None)
             if not variant.seeded:
                 runs.append((variant, replace(base, seed=0, epochs=None, out=str(out / variant.name))))
                 continue
