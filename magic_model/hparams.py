@@ -28,6 +28,13 @@ def _check_size(title: str, parameters: int, layers: int, hint: str) -> None:
                             f"check {hint}")
 
 
+def _positive(title: str, **sizes: int) -> None:
+    """Layer sizes and counts: 0 or less would build an empty or invalid layer, or divide by zero, deep in torch."""
+    for name, value in sizes.items():
+        if value < 1:
+            raise BadInputError(f"{title}: {name} = {value}: must be at least 1")
+
+
 def _fraction(owner: object, *names: str) -> None:
     for name in names:
         value = getattr(owner, name)
@@ -59,6 +66,9 @@ class MagicConfig:
 
     def __post_init__(self) -> None:
         _fraction(self, "dropout", "view_mask", "lang_mask")
+        _positive("MAGiC", image_dim=self.image_dim, text_width=self.text_width, width=self.width, layers=self.layers,
+                  heads=self.heads, feedforward=self.feedforward, head_hidden=self.head_hidden,
+                  n_token_types=self.n_token_types)
         if self.width % self.heads:  # torch's attention would stop on an assert deep in the model's build
             raise BadInputError(f"width = {self.width} and heads = {self.heads}: width must be a multiple of heads")
         _check_size("MAGiC", self.parameters(), self.layers, "width, layers, feedforward, head_hidden")
@@ -83,6 +93,8 @@ class MatchConfig:
 
     def __post_init__(self) -> None:
         _fraction(self, "dropout")
+        _positive("MATCH", image_dim=self.image_dim, embed_dim=self.embed_dim,
+                  **{f"hidden[{i}]": size for i, size in enumerate(self.hidden)})
         _check_size("MATCH", self.parameters(), len(self.hidden), "hidden")
 
     def parameters(self) -> int:

@@ -79,6 +79,20 @@ def test_a_config_too_large_to_build_is_refused_before_anything_is_allocated(bui
         build()
 
 
+@pytest.mark.parametrize(("build", "message"), [
+    (lambda: MagicConfig(heads=0), "MAGiC: heads = 0: must be at least 1"),  # was a ZeroDivisionError
+    (lambda: MagicConfig(width=0), "MAGiC: width = 0: must be at least 1"),  # was built: an empty model
+    (lambda: MagicConfig(layers=-1), "MAGiC: layers = -1: must be at least 1"),
+    (lambda: MagicConfig(feedforward=0), "MAGiC: feedforward = 0: must be at least 1"),
+    (lambda: MagicConfig(head_hidden=-3), "MAGiC: head_hidden = -3: must be at least 1"),
+    (lambda: MatchConfig(hidden=(256, 0)), r"MATCH: hidden\[1\] = 0: must be at least 1"),
+    (lambda: MatchConfig(image_dim=0), "MATCH: image_dim = 0: must be at least 1"),
+])
+def test_a_size_below_one_is_refused_in_one_line(build, message: str) -> None:
+    with pytest.raises(BadInputError, match=message):
+        build()
+
+
 @pytest.mark.parametrize("name", VARIANTS)
 def test_swapping_objects_swaps_logits(name: str) -> None:
     m, (img, tok, pad, pooled) = model(name), inputs()
