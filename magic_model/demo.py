@@ -27,12 +27,15 @@ DEMO = "demo"  # what the demo's output folders record as their maker (fileio.MA
 @dataclass
 class DemoConfig:
     out: Path = Path(DEMO_STORE).parent  # demo_out: the default --store of info / verify points here after a demo
-    objects: int = 320  # 64 families: val gets 6 (about 190 entries), test 13; 160 left val at 3 families
+    objects: int = 320  # 46 families of 7: val gets 5 (about 300 entries), test 9; 160 left val at 3 families
     seed: int = 0
     render_size: int = 96
     model: str = str(DEMO_CONFIG)  # open_clip name or config JSON
     pretrained: str | None = None  # real weights: skip the warm-up
-    warmup_steps: int = 2500  # contrastive warm-up steps (only without real weights); 400 left test at chance
+    # contrastive warm-up steps (only without real weights); 400 left test at chance. The encoder sees the renders'
+    # 96 px (64 before): exact count held out 65-66 against 54-60 at 64 px, at 1,800 and 2,500 steps; a 96-px step
+    # costs 1.43x, so 2,200 keeps the warm-up near its 64-px time (measured 2026-12-22, docs/demo.md)
+    warmup_steps: int = 2200
     pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
     # At 20 epochs MAGiC's best validation came at epoch 9, MATCH's at 7 (the LR is constant after its warm-up, so a
     # 12-epoch run is the first 12 epochs of a 20-epoch one); 12 keeps `make demo` under 10 minutes
@@ -59,8 +62,11 @@ def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
     trained again."""
     from snare_features.producers.warmup import RECIPE
 
-    return {"model": cfg.model, "steps": cfg.warmup_steps, "seed": cfg.seed, "objects": cfg.objects,
-            "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects, "recipe": RECIPE}
+    config = Path(cfg.model)  # a config file's content, not only its name: an edited file is another model
+    content = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else None
+    return {"model": cfg.model, "model_config_sha256": content, "steps": cfg.warmup_steps, "seed": cfg.seed,
+            "objects": cfg.objects, "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects,
+            "recipe": RECIPE}
 
 
 def read_warmup_record(path: Path, settings: dict[str, Any]) -> dict[str, Any] | None:

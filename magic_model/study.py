@@ -261,6 +261,10 @@ class Claim:
 
 CLAIMS = (
     Claim("view context on one-sided parts", "no-view-context", ("side",)),
+    # only a view that shows the one-sided part and the sticker together says they are on one side: pooled views
+    # (MATCH's mean, the ablation's max over projected views) see both parts either way
+    Claim("view context on the sticker's side against the one-sided part", "no-view-context", ("sticker",)),
+    Claim("views, not their mean, on the sticker's side (vs MATCH)", "match", ("sticker",)),
     Claim("object context on comparatives and count comparisons", "no-object-context", ("size", "count-compare")),
     Claim("MAGiC vs MATCH, every entry", "match", None),
 )

@@ -152,3 +152,17 @@ def test_curves_mark_chance_and_the_best_epoch_and_zero_shot_gets_no_empty_loss_
     import matplotlib.pyplot as plt
 
     plt.close("all")
+
+
+def test_an_edited_model_config_file_is_another_warm_up(tmp_path: Path) -> None:
+    """The warm-up checkpoint is reused only for the same settings; a config file edited in place (the demo's
+    image size, say) is another model although its path is the same."""
+    from magic_model.demo import warmup_settings
+
+    config = tmp_path / "model.json"
+    config.write_text('{"embed_dim": 64, "vision_cfg": {"image_size": 64}}')
+    before = warmup_settings(DemoConfig(out=tmp_path / "demo", model=str(config)))
+    config.write_text('{"embed_dim": 64, "vision_cfg": {"image_size": 96}}')
+    after = warmup_settings(DemoConfig(out=tmp_path / "demo", model=str(config)))
+    assert before != after and before["model"] == after["model"]
+    assert warmup_settings(DemoConfig(out=tmp_path / "demo", model="ViT-B-32"))["model_config_sha256"] is None

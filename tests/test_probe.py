@@ -13,8 +13,16 @@ import torch
 
 from magic_model.demo import DemoConfig, run_demo
 from snare_features.producers.synth.folds import make_benchmark
-from snare_features.producers.synth.probe import HIDDEN, SHOWN, format_probes, image_probes, probe_store
-from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN
+from snare_features.producers.synth.probe import (
+    HIDDEN,
+    SHOWN,
+    STICKER_POOLED,
+    STICKER_SHOWN,
+    format_probes,
+    image_probes,
+    probe_store,
+)
+from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.store import FeatureStore
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -61,6 +69,27 @@ def test_the_probe_sees_a_part_from_the_views_that_show_it_and_chance_from_the_o
     assert rows[SHOWN]["accuracy"] > rows[HIDDEN]["accuracy"] + 0.3
 
 
+def test_the_stickers_side_is_read_from_the_views_of_the_part_and_not_from_the_views_averaged() -> None:
+    """Features that carry the one-sided part and the sticker exactly where the generator says a view shows them:
+    the views of the part tell whether the sticker is beside it, the mean of the views cannot (either face is seen
+    from three views), which is why the sticker's pairs need a model that reads views, not their mean."""
+    objects, _ = make_benchmark(320, seed=0)
+    records = {o.object_id: {"split": o.split, "family": o.family, **vars(o.attrs)} for o in objects}
+    ids = list(records)
+    rng = np.random.default_rng(0)
+    views = list(range(6, 14))
+    features = rng.standard_normal((len(ids), len(views), 6))
+    for n, i in enumerate(ids):
+        facing, _ = sticker_visible_in(records[i]["sticker"])
+        for k, v in enumerate(views):
+            features[n, k, 0] += 4 * (records[i]["side"] and v in SIDE_SHOWN_IN)
+            features[n, k, 1] += 4 * (v in facing)
+    rows = by_name(image_probes(records, features, ids, views))
+    table = format_probes(list(rows.values()))
+    assert rows[STICKER_SHOWN]["accuracy"] >= 0.95 and rows[STICKER_POOLED]["accuracy"] <= 0.65, table
+    assert rows[STICKER_POOLED]["n"] == sum(records[i]["side"] and records[i]["split"] != "train" for i in ids)
+
+
 def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_category() -> None:
     """Features that carry the count in a channel of each category's own: the probe reads it for the held-out
     objects of categories it was fitted on and not for the unseen category's, whose channel it never saw."""
@@ -76,7 +105,9 @@ def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_c
     seen, unseen = rows["image: count, categories in train"], rows["image: count, categories not in train"]
     table = format_probes(list(rows.values()))
     assert seen["n"] + unseen["n"] == rows["image: count"]["n"] and unseen["n"] > 0, table
-    assert seen["accuracy"] >= 0.95 and unseen["accuracy"] <= 0.5, table
+    # the unseen category's held-out objects are a few families, mostly of one count: reading nothing of its
+    # channel gives about their majority rate, reading it would give about the seen categories' 95+
+    assert seen["accuracy"] >= 0.95 and unseen["accuracy"] <= unseen["majority"] + 0.1 < seen["accuracy"], table
 
 
 def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_model(demo: dict) -> None:

@@ -175,6 +175,8 @@ def made_up_scores() -> dict:
                 "no-object-context": (0.70, 0.75, 0.72), "match": (0.81, 0.79, 0.83)}
     side = {"magic": (30, 32, 35), "no-view-context": (20, 25, 22), "no-object-context": (30, 31, 29),
             "match": (26, 24, 28)}  # correct of 40 one-sided-part entries
+    sticker = {"magic": (25, 27, 26), "no-view-context": (18, 16, 20), "no-object-context": (24, 26, 25),
+               "match": (15, 17, 14)}  # correct of 30 sticker entries
     scores: dict = {}
     for name, values in accuracy.items():
         for split, shift in (("val", 0.0), ("test", -0.01)):
@@ -182,7 +184,7 @@ def made_up_scores() -> dict:
                 {"seed": seed, "visual": a + shift + 0.02, "blind": a + shift - 0.02, "all": a + shift,
                  "kinds": {"side/visual": side[name][seed] / 40},
                  "kind_counts": {"side": [side[name][seed], 40], "size": [int(60 * (a + shift)), 60],
-                                 "count-compare": [10 + seed, 20]}}
+                                 "count-compare": [10 + seed, 20], "sticker": [sticker[name][seed], 30]}}
                 for seed, a in enumerate(values)]
     return scores
 
@@ -204,16 +206,21 @@ def test_study_summary_corrects_the_rows_p_values_and_tests_each_claim_on_its_ki
         assert [t["p_adjusted"] for t in tests] == pytest.approx(list(stats.false_discovery_control(raw)))
         assert result["variants"]["magic"][split]["all"]["vs_magic"] is None
     assert result["correction"] == CORRECTION and "Benjamini-Hochberg" in CORRECTION
-    claims = {c["variant"]: c for c in result["claims"]}
+    by_name = {c["claim"]: c for c in result["claims"]}
+    assert len(by_name) == 5
+    claims = {c["variant"]: c for c in result["claims"] if c["kinds"] != ["sticker"]}
     assert set(claims) == {"no-view-context", "no-object-context", "match"}
+    sticker = [c for c in result["claims"] if c["kinds"] == ["sticker"]]
+    assert [c["variant"] for c in sticker] == ["no-view-context", "match"]
+    assert sticker[1]["test"]["variant"] == pytest.approx([15 / 30, 17 / 30, 14 / 30])  # MATCH, per seed
     view = claims["no-view-context"]["test"]  # MAGiC vs no view context on the one-sided part only
     assert view["magic"] == pytest.approx([30 / 40, 32 / 40, 35 / 40])
     expected = stats.ttest_ind([30 / 40, 32 / 40, 35 / 40], [20 / 40, 25 / 40, 22 / 40], equal_var=False)
     assert view["test"]["p"] == pytest.approx(expected.pvalue) and view["test"]["diff"] > 0
     objects = claims["no-object-context"]["val"]["magic"]  # comparatives and count comparisons pooled
     assert objects[0] == pytest.approx((int(60 * 0.80) + 10) / 80)
-    claim_p = [claims[n]["test"]["test"]["p"] for n in ("no-view-context", "no-object-context", "match")]
-    assert [claims[n]["test"]["test"]["p_adjusted"] for n in ("no-view-context", "no-object-context", "match")] == \
+    claim_p = [c["test"]["test"]["p"] for c in result["claims"]]  # the five claims corrected among themselves
+    assert [c["test"]["test"]["p_adjusted"] for c in result["claims"]] == \
         pytest.approx(list(stats.false_discovery_control(claim_p)))
     table = format_study(result)
     assert "p (BH)" in table and "Benjamini-Hochberg" in table

@@ -17,7 +17,16 @@ from snare_features.producers.render import is_complete, render_views
 from snare_features.producers.synth import synthesize
 from snare_features.producers.synth.folds import make_benchmark
 from snare_features.producers.synth.language import COLOUR_WORDS
-from snare_features.producers.synth.shapes import CATEGORIES, PALETTE, SIDE, Attrs, build_mesh, shade
+from snare_features.producers.synth.shapes import (
+    CATEGORIES,
+    PALETTE,
+    SIDE,
+    SIDE_SHOWN_IN,
+    STICKER_PAINT,
+    Attrs,
+    build_mesh,
+    shade,
+)
 from snare_features.sources import ViewSource, load_annotations, load_rgb
 
 COLOURS = set(PALETTE) | {w for words in COLOUR_WORDS.values() for w in words} | {"white", "gold", "silver"}
@@ -75,6 +84,10 @@ def holds(text: str, obj: Attrs, other: Attrs, record: dict) -> bool:
         checks.append(obj.count > other.count)
     if re.search(rf" fewer {plural} ", text):
         checks.append(obj.count < other.count)
+    if "sticker" in words:  # said against the one-sided part, which is on +X: "same side" is sticker == 1
+        same = re.search(r" (same side|next to|on one side|by the) ", text)
+        opposite = re.search(r" (opposite|other side|away from) ", text)
+        checks.append(bool(same) != bool(opposite) and obj.side and (obj.sticker == 1) == bool(same))
     for token, attribute in (("<part>", "part"), ("<side>", "side")):
         if re.search(rf"(without|no) (an? )?{token}", text):
             checks.append(not getattr(obj, attribute))
@@ -205,7 +218,8 @@ def test_meshes_are_y_up_with_face_colours(bench: Path) -> None:
     assert mesh.visual.kind == "face"
     found = {tuple(int(v) for v in c) for c in np.unique(mesh.visual.face_colors, axis=0)}
     main, accent = (tuple(int(v) for v in shade(record["colour"], a)) for a in (False, True))
-    assert main in found and found <= {main, accent}
+    stickers = {tuple(int(v) for v in shade(c, False)) for c in STICKER_PAINT}
+    assert main in found and found <= {main, accent} | stickers and len(found & stickers) == 1
     assert mesh.bounds[0][1] == pytest.approx(0.0, abs=1e-6)  # stands on y = 0
 
 
@@ -219,6 +233,29 @@ def test_one_sided_part_is_seen_from_some_ring_views_and_hidden_from_others(cate
     counts = ((r > 100) & (b > 100) & (g < 80)).sum(axis=(1, 2))
     assert counts[2] >= 5, counts  # azimuth 90 faces the +X side
     assert counts[6] == 0, counts  # azimuth 270: the body is in front of it
+
+
+@pytest.mark.parametrize("category", sorted(CATEGORIES))
+def test_the_sticker_is_seen_from_the_views_on_its_side_and_hidden_from_the_opposite_one(category: str) -> None:
+    """Which face the sticker is on is view-dependent like the one-sided part: a view on that side shows it, the
+    opposite view does not, and it leaves the one-sided part in sight (sticker_visible_in)."""
+    from snare_features.producers.synth.shapes import STICKER, sticker_visible_in
+
+    cat = CATEGORIES[category]
+    for sticker in (1, -1):
+        attrs = Attrs(category, float(np.mean(cat.height)), float(np.mean(cat.width)), max(cat.counts), True, True,
+                      "grey", sticker)
+        views = np.stack(render_views(build_mesh(attrs, {STICKER: (255, 0, 255, 255), SIDE: (0, 255, 0, 255)}),
+                                      64)[6:])
+        r, g, b = (views[..., i].astype(int) for i in range(3))
+        on_sticker = ((r > 100) & (b > 100) & (g < 80)).sum(axis=(1, 2))
+        on_side = ((g > 150) & (r < 80) & (b < 80)).sum(axis=(1, 2))
+        shown, hidden = sticker_visible_in(sticker)
+        # open frames (chair, bench) and the bookshelf's ladder leave room for a small one only: 2-4 px at 64 px
+        assert on_sticker[shown[1] - 6] >= 2 and max(on_sticker[v - 6] for v in hidden) <= 2, (sticker, on_sticker)
+        # a view on the +X side shows the one-sided part and the sticker together exactly when both are on +X
+        together = [v for v in SIDE_SHOWN_IN if on_side[v - 6] >= 5 and on_sticker[v - 6] >= 2]
+        assert bool(together) == (sticker == 1), (sticker, on_side, on_sticker)
 
 
 def test_synth_cli(tmp_path: Path) -> None:
@@ -261,6 +298,23 @@ def test_one_sided_part_descriptions_are_of_pairs_that_differ_in_nothing_else() 
     families = {o.family for o in objects}
     with_pair = {by_id[e["objects"][0]].family for e in side}
     assert with_pair == families
+
+
+def test_sticker_descriptions_are_of_pairs_with_the_part_that_differ_only_in_the_stickers_side() -> None:
+    """The test of view context no pooling passes: every entry about the sticker is a same-family pair, both with
+    the one-sided part, differing in the sticker's face alone, and every family of 3 or more holds such a pair."""
+    from snare_features.producers.synth.language import differing
+
+    objects, folds = make_benchmark(320, seed=0)
+    by_id = {o.object_id: o for o in objects}
+    sticker = [e for entries in folds.values() for e in entries if e["kind"] == "sticker"]
+    assert sticker
+    for e in sticker:
+        a, b = (by_id[o] for o in e["objects"])
+        assert a.family == b.family and differing(a.attrs, b.attrs) == ["sticker"], e
+        assert a.attrs.side and b.attrs.side and {a.attrs.sticker, b.attrs.sticker} == {1, -1}, e
+    sizes = {f: sum(o.family == f for o in objects) for f in {o.family for o in objects}}
+    assert {by_id[e["objects"][0]].family for e in sticker} == {f for f, n in sizes.items() if n >= 3}
 
 
 def test_every_kind_has_enough_entries_in_val_and_test_at_the_demo_size() -> None:

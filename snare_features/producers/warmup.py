@@ -8,8 +8,10 @@ distractor seen from the same view, the warm-up can use the synthetic benchmark'
 
 - a description of the one-sided part is paired with a view that shows the part (``SIDE_SHOWN_IN``), not a random
   view, so the contrastive pair holds what the words say;
-- per-view auxiliary heads on the image embedding (category, colour, part present, exact count, and the one-sided
-  part visible in this view) teach the image tower what is visible. The heads exist during the warm-up only: the
+- per-view auxiliary heads on the image embedding (category, colour, part present, exact count, the one-sided
+  part visible in this view, and the sticker visible in this view) teach the image tower what is visible; a
+  description of the sticker's side against the one-sided part is paired with a view of the one-sided part, which
+  shows the sticker too exactly when they are on one side. The heads exist during the warm-up only: the
   saved state_dict is the open_clip model's alone, so ``--pretrained PATH`` loads it like any checkpoint (and real
   CLIP weights replace it the same way).
 
@@ -31,12 +33,14 @@ from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
-from snare_features.producers.synth.shapes import SIDE_SHOWN_IN
+from snare_features.producers.synth.shapes import SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v3: contrastive, same-view hard negatives, view-matched one-sided descriptions, ground-truth heads "
-          "x10")
-HEADS = ("category", "colour", "part", "count", "side_visible")  # per-view auxiliary targets (warm-up only)
+RECIPE = ("stand-in v4: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
+          "ground-truth heads x10 with the sticker's visibility")
+# per-view auxiliary targets (warm-up only)
+HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
+VIEW_MATCHED_KINDS = ("side", "sticker")  # descriptions paired with a view of the one-sided part
 IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
 KINDS_FILE = "kinds.json"  # beside a synthetic benchmark's folds: each entry's kind, split by split
 
@@ -59,7 +63,8 @@ class WarmupConfig:
     # 2,500 steps): x1 part 85 / one-sided part averaged 64 / from the views that show it 67; x4 94 / 79 / 87;
     # x10 98 / 85 / 88 (corpus rendered at the benchmark's 96 px), the hiding view staying near chance (51-57)
     aux_weight: float = 10.0
-    show_described: bool = True  # a one-sided-part description gets a view that shows the part (needs kinds.json)
+    # a one-sided-part or sticker description gets a view that shows the one-sided part (needs kinds.json)
+    show_described: bool = True
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -68,7 +73,8 @@ def objectives(cfg: WarmupConfig) -> list[str]:
     if cfg.pair_weight:
         out.append(f"x{cfg.pair_weight}: the description against its same-family distractor seen from the same view")
     if cfg.show_described:
-        out.append(f"one-sided-part descriptions paired with a view that shows the part (views {list(SIDE_SHOWN_IN)})")
+        out.append(f"one-sided-part and sticker descriptions paired with a view that shows the one-sided part (views "
+                   f"{list(SIDE_SHOWN_IN)})")
     if cfg.truth and cfg.aux_weight:
         out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
                    f"({', '.join(HEADS)}), dropped before the weights are saved")
@@ -116,9 +122,11 @@ def load_truth(files: tuple[Path, ...]) -> dict[str, dict[str, Any]]:
         for object_id, rec in table.items():
             ok = isinstance(rec, dict) and isinstance(rec.get("category"), str) and isinstance(rec.get("colour"), str) \
                 and isinstance(rec.get("part"), bool) and isinstance(rec.get("side"), bool) \
-                and isinstance(rec.get("count"), int) and not isinstance(rec.get("count"), bool)
+                and isinstance(rec.get("count"), int) and not isinstance(rec.get("count"), bool) \
+                and rec.get("sticker") in (1, -1) and not isinstance(rec.get("sticker"), bool)
             if not ok:
-                raise BadInputError(f"{file}: object {object_id!r} lacks category, colour, part, count or side")
+                raise BadInputError(f"{file}: object {object_id!r} lacks category, colour, part, count, side or "
+                                    f"sticker (1 or -1): an objects.json of synth before generator version 3?")
             truth[object_id] = rec
     return truth
 
@@ -127,7 +135,8 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
                  views: tuple[int, ...]) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
     """Per object and view, the class of every head (IGNORE where there is no ground truth), and class counts.
     The one-sided part's visibility is 1 where the view shows it, 0 where the object has none, and unknown (IGNORE)
-    where the object has it but the view does not face it: that view is not taught to hide it, only measured."""
+    where the object has it but the view does not face it: that view is not taught to hide it, only measured. The
+    sticker's is 1 from the views that face its face, 0 from those that face the opposite one, unknown between."""
     records = [truth.get(o) for _, o in objects]
     known = [r for r in records if r is not None]
     classes = {h: sorted({r[h] for r in known}, key=str) for h in ("category", "colour", "count")}
@@ -140,7 +149,10 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
             targets[h][i] = values.index(rec[h])
         targets["part"][i] = int(rec["part"])
         targets["side_visible"][i] = torch.where(shows, 1, IGNORE) if rec["side"] else 0
-    sizes = {h: len(v) for h, v in classes.items()} | {"part": 2, "side_visible": 2}
+        facing, opposite = sticker_visible_in(rec["sticker"])
+        targets["sticker_visible"][i] = torch.tensor([1 if v in facing else 0 if v in opposite else IGNORE
+                                                      for v in views])
+    sizes = {h: len(v) for h, v in classes.items()} | {"part": 2, "side_visible": 2, "sticker_visible": 2}
     return targets, sizes
 
 
@@ -173,7 +185,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     target_rows = torch.tensor([row[t] for t in targets])
     distractor_rows = torch.tensor([row[d] for d in distractors])
     showing = [k for k, v in enumerate(cfg.views) if v in SIDE_SHOWN_IN]
-    is_side = np.array([k == "side" for k in kinds]) if cfg.show_described and showing else np.zeros(len(texts), bool)
+    is_side = np.array([k in VIEW_MATCHED_KINDS for k in kinds]) if cfg.show_described and showing \
+        else np.zeros(len(texts), bool)
     use_heads = bool(cfg.truth) and cfg.aux_weight > 0
     truth, heads = {}, torch.nn.ModuleDict()
     if use_heads:

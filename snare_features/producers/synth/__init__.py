@@ -3,8 +3,8 @@
 Layout under ``out``: ``meshes/<id>.ply`` (per-face colours), ``screenshots/<id>/<id>-<k>.png`` (the
 ShapeNetSem layout, from ``producers.render``), ``folds/{train,val,test}.json`` (SNARE's schema; test
 without labels, which are in ``folds/test_answers.json`` in the same order), ``folds/kinds.json`` (each
-entry's kind of description, split by split, in entry order: colour, size, count, count-compare, part, side)
-and ``objects.json`` (each object's category, split and attributes). The same seed and size give
+entry's kind of description, split by split, in entry order: colour, size, count, count-compare, part, side,
+sticker) and ``objects.json`` (each object's category, split and attributes). The same seed and size give
 byte-identical JSON and meshes.
 """
 

@@ -16,10 +16,14 @@ from itertools import combinations
 
 import numpy as np
 
-from snare_features.producers.synth.language import SHAPE_ATTRIBUTES, describe_with_kind, differing
+from snare_features.producers.synth.language import (
+    ALONE_ATTRIBUTES,
+    describe_with_kind,
+    differing,
+)
 from snare_features.producers.synth.shapes import CATEGORIES, PALETTE, Attrs
 
-FAMILY_SIZE = 5
+FAMILY_SIZE = 7  # a base, its one-sided-part variant, the sticker variant and four others (make_family)
 MIN_OBJECTS = 20
 SPLIT_FRACTIONS = {"val": 0.1, "test": 0.2}  # of families; the rest is train
 SIZE_RATIO = (1.5, 1.8)  # a changed height or width differs at least this much: clearly visible
@@ -28,7 +32,8 @@ ENTRIES_PER_PAIR = 3
 P_EXTRA_ENTRY = 0.17  # about 6.3 entries per object, as SNARE's 50,000 entries over 7,900 objects
 # A pair that differs only in the one-sided part is the test of view context (only the views that show the part tell
 # the two apart), and it is the only pair whose descriptions may be about that part: every family has one, and it
-# gets more descriptions, so the kind holds enough entries to be measured on a demo-size test split.
+# gets more descriptions, so the kind holds enough entries to be measured on a demo-size test split. The same holds
+# for the pair that differs only in the sticker's side (both with the one-sided part), the test no pooling passes.
 SIDE_ONLY_ENTRIES = 6
 
 
@@ -43,8 +48,9 @@ class SynthObject:
 
 
 # bump when a shape builder, the palette or the mix of pairs and descriptions changes (2: every family has a pair
-# differing only in the one-sided part, and only such pairs are described by it; more count comparisons)
-GENERATOR_VERSION = 2
+# differing only in the one-sided part, and only such pairs are described by it; more count comparisons. 3: every
+# object has a sticker on its +X or -X face, every family a pair differing only in its side, families of 7)
+GENERATOR_VERSION = 3
 
 
 def object_id(attrs: Attrs) -> str:
@@ -66,6 +72,7 @@ def sample_base(rng: np.random.Generator, category: str) -> Attrs:
         part=bool(rng.random() < 0.5),
         side=bool(rng.random() < 0.5),
         colour=str(rng.choice(list(PALETTE))),
+        sticker=int(rng.choice([1, -1])),
     )
 
 
@@ -80,6 +87,8 @@ def vary(rng: np.random.Generator, base: Attrs, attribute: str) -> Attrs:
         new = int(rng.choice([c for c in cat.counts if abs(c - value) >= 2]))
     elif attribute == "colour":
         new = str(rng.choice([c for c in PALETTE if c != value]))
+    elif attribute == "sticker":
+        new = -value
     else:
         new = not value
     fields = {k: getattr(base, k) for k in Attrs.__dataclass_fields__}
@@ -100,19 +109,26 @@ def family_sizes(n_objects: int) -> list[int]:
 
 
 def make_family(rng: np.random.Generator, category: str, size: int) -> list[Attrs]:
-    """A base object and size - 1 variants, each changing a different attribute; one of them always the one-sided
-    part, so the family holds a pair that differs in it alone."""
+    """A base object and size - 1 variants, each changing a different attribute: always the one-sided part, so the
+    family holds a pair that differs in it alone, then (size 3 on) the sticker's side of whichever of those two has
+    the one-sided part, so it holds a pair of objects with the part that differ only in the sticker's side, then
+    the count, the height or the width, the part and the colour, as far as the size goes: a split of a few
+    families holds every kind of description."""
     base = sample_base(rng, category)
-    others = [a for a in (*SHAPE_ATTRIBUTES, "colour") if a != "side"]
-    changed = ["side", *rng.choice(others, size=size - 2, replace=False)] if size >= 2 else []
-    return [base, *(vary(rng, base, str(a)) for a in changed)]
+    family = [base, vary(rng, base, "side")] if size >= 2 else [base]
+    if size >= 3:
+        family.append(vary(rng, family[0] if base.side else family[1], "sticker"))
+    size_attribute = str(rng.choice(["height", "width"]))
+    others = ["count", size_attribute, "part", "colour"][: max(0, size - 3)]  # every kind in every full family
+    return family + [vary(rng, base, a) for a in others]
 
 
 def assign_splits(rng: np.random.Generator, categories: list[str], unseen: str) -> list[str]:
     """A split per family: the unseen category's families go to val and test, the quotas fill from the rest.
 
-    The seen families for val and test are taken one per category before any category gives a second,
-    so a small val or test split still spans as many categories as it has families.
+    Each of val and test takes its seen families round robin over the categories (the category it holds fewest
+    of first, ties in a seeded order), so a small val or test split spans as many categories as it has families
+    and a large one holds every category within one family of the others.
     """
     n = len(categories)
     quota = {s: max(1, round(f * n)) for s, f in SPLIT_FRACTIONS.items()}
@@ -120,12 +136,22 @@ def assign_splits(rng: np.random.Generator, categories: list[str], unseen: str) 
     held = [i for i, c in enumerate(categories) if c == unseen]
     for k, i in enumerate(held):  # alternate val / test in proportion to the quotas
         splits[i] = "val" if k % (1 + quota["test"] // quota["val"]) == 0 else "test"
-    shuffled = [int(i) for i in rng.permutation(n) if categories[i] != unseen]
-    rank = {i: sum(categories[j] == categories[i] for j in shuffled[:k]) for k, i in enumerate(shuffled)}
-    seen = sorted(shuffled, key=lambda i: rank[i], reverse=True)  # pop() takes low ranks: one per category first
+    pool: dict[str, list[int]] = {}
+    for i in rng.permutation(n):
+        if categories[i] != unseen:
+            pool.setdefault(categories[i], []).append(int(i))
+    order = list(pool)  # categories in the seeded order of their first family
+    spare = {c: pool[c][:1] for c in order}  # one family of every seen category stays in train, while it can
+    pool = {c: pool[c][1:] for c in order}
     for split in ("val", "test"):
+        taken = dict.fromkeys(order, 0)
         for _ in range(max(0, quota[split] - splits.count(split))):
-            splits[seen.pop()] = split
+            left = [c for c in order if pool[c]] or [c for c in order if spare[c]]  # a tiny benchmark: spares too
+            if not left:
+                break
+            category = min(left, key=lambda c: taken[c])  # min keeps the first of equals: the seeded order
+            splits[(pool[category] or spare[category]).pop()] = split
+            taken[category] += 1
     if "train" not in splits:
         raise ValueError("too few families for a train split")
     return splits
@@ -134,10 +160,15 @@ def assign_splits(rng: np.random.Generator, categories: list[str], unseen: str) 
 def pair_entries(rng: np.random.Generator, a: SynthObject, b: SynthObject) -> list[dict]:
     """SNARE entries for one pair: a few descriptions, each of a random target, visual or blind."""
     diff = differing(a.attrs, b.attrs)
-    n = SIDE_ONLY_ENTRIES if diff == ["side"] else ENTRIES_PER_PAIR + int(rng.random() < P_EXTRA_ENTRY)
-    # only the one-sided part tells them apart but for colour: described by colour (visual), never by the part,
-    # so every description of the one-sided part is of a pair that differs in nothing else
-    has_shape_difference = any(k != "colour" for k in diff) and diff != ["side", "colour"]
+    shape = [k for k in diff if k != "colour"]
+    alone = diff == shape and len(shape) == 1 and shape[0] in ALONE_ATTRIBUTES
+    n = SIDE_ONLY_ENTRIES if alone else ENTRIES_PER_PAIR + int(rng.random() < P_EXTRA_ENTRY)
+    # told apart only by the one-sided part or the sticker and something else: described by colour (visual) where
+    # that is the something else, never by the part or the sticker, so every description of either is of a pair
+    # that differs in nothing else; a pair differing in both and nothing else is not described
+    has_shape_difference = bool(shape) and (alone or not set(shape) <= set(ALONE_ATTRIBUTES))
+    if len(diff) > 2 or (not has_shape_difference and "colour" not in diff):  # pairs differ in one or two things
+        return []
     entries: list[dict] = []
     seen: set[tuple[str, str]] = set()
     for _ in range(4 * n):

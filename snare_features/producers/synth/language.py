@@ -13,7 +13,9 @@ import numpy as np
 
 from snare_features.producers.synth.shapes import CATEGORIES, Attrs, Category
 
-SHAPE_ATTRIBUTES = ("height", "width", "count", "part", "side")
+SHAPE_ATTRIBUTES = ("height", "width", "count", "part", "side", "sticker")
+# described only where they are a pair's one shape difference: the tests of view context
+ALONE_ATTRIBUTES = ("side", "sticker")
 COLOUR_WORDS: dict[str, tuple[str, ...]] = {"grey": ("grey", "gray"), "purple": ("purple", "violet")}
 NUMBER_WORDS = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five", 6: "six", 7: "seven", 8: "eight"}
 
@@ -43,6 +45,15 @@ COUNT_TEMPLATES = ("the {np} with {n} {noun}", "a {np} with {n} {noun}", "the {n
 MORE_TEMPLATES = ("the {np} with more {plural}", "the {np} that has more {plural}")
 FEWER_TEMPLATES = ("the {np} with fewer {plural}", "the {np} that has fewer {plural}")
 P_COUNT_COMPARE = 0.5  # of count descriptions, the share that compares ("more legs"): the rarest kind otherwise
+# the sticker against the one-sided part ({side}: its bare noun): no single view's content and no pooling of views
+# says which; a view that shows the one-sided part shows the sticker too exactly when they are on the same side
+STICKER_TEMPLATES: dict[bool, tuple[str, ...]] = {
+    True: ("the {np} with the sticker on the same side as its {side}", "the {np} whose sticker is next to its {side}",
+           "the {np} with its {side} and its sticker on one side", "{np} with the sticker by the {side}"),
+    False: ("the {np} with the sticker opposite its {side}", "the {np} whose sticker is on the other side from its "
+            "{side}", "the {np} with its {side} and its sticker on opposite sides", "{np} with the sticker away "
+            "from the {side}"),
+}
 COLOUR_TEMPLATES = ("the {c} {noun}", "a {c} {noun}", "the {c} one", "the {noun} that is {c}", "{c} {noun}")
 
 
@@ -87,7 +98,7 @@ def tidy(text: str) -> str:
 
 
 # What a description talks about: the study's per-kind breakdown (where object and view context matter).
-KINDS = ("colour", "size", "count", "count-compare", "part", "side")
+KINDS = ("colour", "size", "count", "count-compare", "part", "side", "sticker")
 
 
 def describe(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool) -> str:
@@ -105,8 +116,8 @@ def phrase(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool,
            with_kind: bool = False) -> str | tuple[str, str]:
     """A description true of ``target`` and false of ``other``; visual ones name the target's colour (and,
     with ``with_kind``, what it is about: colour, a comparative size, an exact count or a count comparison,
-    a part, or the one-sided part, which only some views show; only a pair differing in nothing else of its shape
-    is described by the one-sided part).
+    a part, the one-sided part, which only some views show, or the sticker's side against it, which only a view
+    showing both tells; only a pair differing in nothing else of its shape is described by either).
 
     Raises ValueError for a blind description of a pair that differs only in colour.
     """
@@ -121,11 +132,11 @@ def _phrase(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool)
     if not visual and not shape:
         raise ValueError("a blind description needs a shape difference")
     noun = pick(rng, cat.nouns) if rng.random() < 0.75 else "one"
-    if visual and "colour" in diff and (not shape or shape == ["side"] or rng.random() < 0.5):
+    if visual and "colour" in diff and (set(shape) <= set(ALONE_ATTRIBUTES) or rng.random() < 0.5):
         colour = pick(rng, COLOUR_TEMPLATES).format(c=colour_word(rng, target.colour), noun=pick(rng, cat.nouns))
         return colour, "colour"
-    # the one-sided part is described only where it is the one shape difference: a pair told apart by it alone
-    attribute = pick(rng, [k for k in shape if k != "side"] or shape)
+    # the one-sided part and the sticker are described only where one is the one shape difference
+    attribute = pick(rng, [k for k in shape if k not in ALONE_ATTRIBUTES] or shape)
     np_ = f"{colour_word(rng, target.colour)} {noun}" if visual else noun
     if attribute in ("height", "width"):
         key = (attribute, getattr(target, attribute) > getattr(other, attribute))
@@ -135,5 +146,10 @@ def _phrase(rng: np.random.Generator, target: Attrs, other: Attrs, visual: bool)
     if attribute == "count":
         text = count_phrase(rng, cat, target, other, np_)
         return text, "count-compare" if any(w in text.split() for w in ("more", "fewer")) else "count"
+    if attribute == "sticker":
+        if not (target.side and other.side):
+            raise ValueError("the sticker is described against the one-sided part: both objects need it")
+        same = target.sticker == 1  # the one-sided part is on +X
+        return pick(rng, STICKER_TEMPLATES[same]).format(np=np_, side=cat.side_noun[1]), "sticker"
     nouns = cat.part_noun if attribute == "part" else cat.side_noun
     return part_phrase(rng, nouns, getattr(target, attribute), np_, side=attribute == "side"), attribute

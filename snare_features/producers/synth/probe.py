@@ -10,6 +10,9 @@ Each probe is an L2 logistic regression fitted on train objects (or train descri
 - images, one view at a time: the one-sided part at every view position, and summarised over the views that show it
   (``SIDE_SHOWN_IN``) and those that hide it (``SIDE_HIDDEN_IN``): a feature that carries the part only where it is
   visible is what the paper's view context needs;
+- the sticker beside or opposite the one-sided part (objects that have the part), from the views averaged and from
+  the views that show the part (where the sticker shows too exactly when it is beside it): what a view-by-view
+  model can read and a pooled one may not;
 - texts (pooled embedding, and the token features MAGiC reads, averaged): what each kind of description says.
 """
 
@@ -31,6 +34,8 @@ HELD_OUT = ("val", "test")
 PAIR_WORDS = {"height": "taller", "width": "wider", "count": "more parts"}
 L2_GRID = (1e-3, 1e-2, 1e-1, 1.0)
 SHOWN, HIDDEN = "image, views that show it: side", "image, views that hide it: side"
+STICKER_POOLED = "image: sticker beside the one-sided part"
+STICKER_SHOWN = "image, views that show the part: sticker beside it"
 
 
 def fit_probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, l2: float = 1e-3) -> np.ndarray:
@@ -110,7 +115,7 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
     rows = [score(f"image: {a}", pooled, np.array([str(objects[i][a]) for i in ids]), held, family)
             for a in ("colour", "part", "side", "count")]
     rows += count_by_category(objects, pooled, ids, held, family)
-    attrs = {i: Attrs(**{k: objects[i][k] for k in Attrs.__dataclass_fields__}) for i in ids}
+    attrs = {i: Attrs(**{k: objects[i][k] for k in Attrs.__dataclass_fields__ if k in objects[i]}) for i in ids}
     row = {i: k for k, i in enumerate(ids)}
     for attribute in ("height", "width", "count"):
         pairs = [(a, b) for a, b in combinations(ids, 2) if objects[a]["family"] == objects[b]["family"]
@@ -128,7 +133,22 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
     for name, chosen in ((SHOWN, SIDE_SHOWN_IN), (HIDDEN, SIDE_HIDDEN_IN)):  # named by view position, like the rows
         positions = [k for k, v in enumerate(views) if v in chosen]
         rows.append(summary_row(f"{name} (view {', '.join(map(str, positions))})", [per_view[k] for k in positions]))
-    return rows + per_view
+    return rows + sticker_probes(objects, images, ids, views, held, family) + per_view
+
+
+def sticker_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str], views: list[int], held: np.ndarray,
+                   family: np.ndarray) -> list[dict[str, Any]]:
+    """Whether the sticker is on the one-sided part's side, for the objects that have the part (benchmarks of
+    generator version 3 on): from the views averaged, and from each view that shows the part, summarised."""
+    keep = np.array([bool(objects[i]["side"]) and objects[i].get("sticker") in (1, -1) for i in ids])
+    if not keep.any():
+        return []
+    beside = np.array([str(objects[i].get("sticker") == 1) for i in ids])[keep]
+    x, h, g = images[keep], held[keep], family[keep]
+    positions = [k for k, v in enumerate(views) if v in SIDE_SHOWN_IN]
+    per_view = [score(f"image view {k}: sticker beside it", x[:, k], beside, h, g) for k in positions]
+    return [score(STICKER_POOLED, x.mean(1), beside, h, g),
+            summary_row(f"{STICKER_SHOWN} (view {', '.join(map(str, positions))})", per_view)]
 
 
 def count_by_category(objects: dict[str, dict], pooled: np.ndarray, ids: list[str], held: np.ndarray,
@@ -152,6 +172,8 @@ def text_labels(kind: str, target: dict, other: dict) -> str | None:
         return f"{attribute} {'bigger' if target[attribute] > other[attribute] else 'smaller'}"
     if kind in ("part", "side"):
         return str(target[kind])
+    if kind == "sticker":
+        return "beside" if target.get("sticker") == 1 else "opposite"
     if kind == "count":
         return str(target["count"])
     if kind == "count-compare":

@@ -1,8 +1,11 @@
 """Parametric object categories built from trimesh primitives (no booleans: parts simply overlap).
 
-Every category has the same six attributes, so pairs and descriptions are generic: a height and a width
+Every category has the same seven attributes, so pairs and descriptions are generic: a height and a width
 (proportions; renders are scaled to a unit box), a part count, an optional part, a part on the +X side
-only (seen from some of the ring views, hidden by the body from the others) and a palette colour.
+only (seen from some of the ring views, hidden by the body from the others), a palette colour, and a sticker
+on the +X or the -X face. Which side the sticker is on, against the one-sided part, is a fact no single view
+and no pooling of views states: only a view that shows both, or none of them, tells "on the same side" from
+"on the opposite side" (``sticker_visible_in``).
 Objects are built Z-up with the front facing -Y, then turned Y-up for export (the OBJ / glTF convention).
 """
 
@@ -13,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+from trimesh.ray.ray_pyembree import RayMeshIntersector
 from trimesh.transformations import rotation_matrix, translation_matrix
 
 # Named colours (RGB). No white: the background is white.
@@ -35,6 +39,9 @@ SIDE = "side"  # name of the one-sided part, so tests and analysis can find it
 # and 13 see a sliver of it (0-43 px) and views 6 and 10 its profile (0-105 px), so they are neither.
 SIDE_SHOWN_IN = (7, 8, 9)
 SIDE_HIDDEN_IN = (12,)
+STICKER = "sticker"  # name of the sticker part: a flat square on the +X face (sticker=1) or the -X face (-1)
+STICKER_SIZE = 0.16  # its side, of the object's longest extent (renders scale that to 1): about 12 px at 96 px
+STICKER_PAINT = ("yellow", "blue")  # its colour; the second on a yellow object
 Z_UP_TO_Y_UP = rotation_matrix(-np.pi / 2, [1, 0, 0])
 
 
@@ -49,15 +56,27 @@ class Attrs:
     part: bool
     side: bool
     colour: str
+    sticker: int = 1  # +1: on the +X face, the side of the one-sided part; -1: on the -X face
+
+
+def sticker_visible_in(sticker: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The ring views that face the sticker's face, and those that face the opposite one (+X: views 7-9, where the
+    one-sided part shows; -X: 11-13; view 8 looks from +X, view 12 from -X). The sticker is placed so that the first
+    see it and the second do not (``sticker_part``): a view of the one-sided part shows the sticker exactly when
+    the two are on one side."""
+    plus, minus = SIDE_SHOWN_IN, tuple(20 - v for v in reversed(SIDE_SHOWN_IN))
+    return (plus, minus) if sticker == 1 else (minus, plus)
 
 
 @dataclass(frozen=True)
 class Part:
-    """A named piece of an object; accent pieces get a darker shade of the object's colour."""
+    """A named piece of an object; accent pieces get a darker shade of the object's colour, a painted one the
+    palette colour it names."""
 
     name: str
     mesh: trimesh.Trimesh
     accent: bool = False
+    paint: str | None = None
 
 
 @dataclass(frozen=True)
@@ -339,8 +358,97 @@ def shade(colour: str, accent: bool) -> np.ndarray:
 
 
 def build_parts(attrs: Attrs) -> list[Part]:
-    """The object's named parts, Z up (front -Y, the one-sided part on +X)."""
-    return CATEGORIES[attrs.category].build(attrs)
+    """The object's named parts, Z up (front -Y, the one-sided part on +X, the sticker on the face it names)."""
+    parts = CATEGORIES[attrs.category].build(attrs)
+    return parts + [sticker_part(attrs, parts)]
+
+
+def ring_direction(view: int) -> np.ndarray:
+    """Unit vector from the object towards the camera of ring view 6..13, in the builders' Z-up frame (the renderer's
+    ``camera_poses`` turned back: its Y-up (x, y, z) is (x, -y, z) ... here (x, y, z) = (x_up, -z_up, y_up))."""
+    from snare_features.producers.render import ELEVATION_DEG
+
+    el, az = np.radians(ELEVATION_DEG), np.radians(45.0 * (view - 6))
+    return np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
+
+
+def sticker_part(attrs: Attrs, parts: list[Part]) -> Part:
+    """A flat square (or a strip up to 3:1, on thin edges) on the object's +X (sticker=1) or -X face. In order of
+    preference: clear of the one-sided part (so the views that show both show both); unseen from the opposite view;
+    seen from the views that face it and from few opposite ones (rays cast from its corners to those cameras; open
+    frames such as chairs let some through); on a flat patch of the face; the largest; nearest the face's middle."""
+    from snare_features.producers.render import DISTANCE
+
+    body = trimesh.util.concatenate([p.mesh for p in parts])
+    rays = RayMeshIntersector(body)  # Embree, named: trimesh would fall back to another engine without a word
+    lo, hi = body.bounds
+    longest = float((hi - lo).max())
+    sign = 1.0 if attrs.sticker == 1 else -1.0
+    side_parts = [p.mesh for p in parts if p.name == SIDE]
+    side_box = trimesh.util.concatenate(side_parts).bounds if side_parts and sign > 0 else None
+    middle = np.array([(lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2])
+    shown, hidden = sticker_visible_in(attrs.sticker)
+    cameras = (lo + hi) / 2 + DISTANCE * longest * np.stack([ring_direction(v) for v in (*shown, *hidden)])
+    thickness = 0.008 * longest
+    best_key, best = None, None
+    for scale in (1.0, 0.75, 0.5, 0.35, 0.25):
+        for aspect in (1, 2, 3):
+            size = np.array([1.0, 1.0 / aspect]) * STICKER_SIZE * scale * longest  # along y, along z
+            centres, face, flat, clear = _face_patches(body, rays, sign, size, side_box)
+            keep = np.flatnonzero(~np.isnan(face))
+            if not len(keep):
+                continue
+            offsets = np.array([(0, 0), (-0.3, -0.3), (-0.3, 0.3), (0.3, -0.3), (0.3, 0.3)]) * size
+            x = face[keep] + sign * (thickness + 1e-3 * longest)
+            points = np.concatenate([np.column_stack([np.full(len(offsets), x[k]), centres[i] + offsets])
+                                     for k, i in enumerate(keep)])
+            origins = np.repeat(points, len(cameras), axis=0)
+            towards = np.tile(cameras, (len(points), 1)) - origins
+            blocked = rays.intersects_any(origins, towards / np.linalg.norm(towards, axis=1, keepdims=True))
+            seen = (~blocked).reshape(len(keep), len(offsets), len(cameras)).sum(1)  # points seen, per camera
+            for row, i in enumerate(keep):  # cameras: the facing views, then the opposite ones (the middle direct)
+                facing, opposite = seen[row, :len(shown)], seen[row, len(shown):]
+                key = (bool(clear[i]), opposite[1] == 0, min(int(facing.sum()), 12) - 2 * int(opposite.sum()),
+                       bool(flat[i]), float(size.prod()), -float(np.linalg.norm(centres[i] - middle)))
+                if best_key is None or key > best_key:
+                    best_key, best = key, (size, centres[i], float(face[i]))
+    if best is None:  # no ray met it (a few thin rods): the outermost vertex on that side
+        x, y, z = body.vertices[np.argmax(sign * body.vertices[:, 0])]
+        best = (np.full(2, STICKER_SIZE * 0.25 * longest), np.array([y, z]), float(x))
+    size, (y, z), x = best
+    paint = STICKER_PAINT[int(attrs.colour == STICKER_PAINT[0])]
+    return Part(STICKER, box((thickness, *size), (x + sign * thickness / 2, y, z)), paint=paint)
+
+
+def _face_patches(body: trimesh.Trimesh, rays: RayMeshIntersector, sign: float, size: np.ndarray,
+                  side_box: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate (y, z) centres on a grid over the body's face towards sign * X, the x where a ray from outside
+    first meets the body at each (NaN: a miss, or a meeting in the inner part of the body), whether the rectangle
+    of sides `size` (y, z) there lies on a flat patch (its corners meet the body within a quarter of its smaller
+    side of each other) and whether it is clear of `side_box`."""
+    lo, hi = body.bounds
+    ys, zs = np.meshgrid(np.linspace(lo[1] + size[0] / 2, hi[1] - size[0] / 2, 9),
+                         np.linspace(lo[2] + size[1] / 2, hi[2] - size[1] / 2, 13))
+    centres = np.stack([ys.ravel(), zs.ravel()], 1)
+    corners = np.array([(0, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)]) * size / 2
+    points = (centres[:, None, :] + corners[None]).reshape(-1, 2)
+    start = np.column_stack([np.full(len(points), sign * (abs(hi[0]) + abs(lo[0]) + 1)), points])
+    hits, which, _ = rays.intersects_location(start, np.tile([-sign, 0.0, 0.0], (len(points), 1)))
+    first = np.full(len(points), np.nan)
+    for x, ray in zip(hits[:, 0], which, strict=True):
+        if np.isnan(first[ray]) or sign * x > sign * first[ray]:
+            first[ray] = x
+    outer = float(np.max(sign * body.vertices[:, 0]))
+    first[sign * first < 0.4 * outer] = np.nan  # deep inside (under a table top): not on this face
+    first = first.reshape(len(centres), len(corners))
+    met = ~np.isnan(first).any(1)
+    spread_ = np.where(met, np.ptp(np.where(met[:, None], first, 0.0), axis=1), np.inf)
+    flat = met & (spread_ <= 0.25 * size.min())
+    clear = ~np.isnan(first[:, 0])
+    if side_box is not None:
+        mid, extent = side_box.mean(0)[1:], side_box[1, 1:] - side_box[0, 1:]
+        clear &= (np.abs(centres - mid) >= (extent + size) / 2).any(1)
+    return centres, first[:, 0], flat, clear
 
 
 def build_mesh(attrs: Attrs, colours: dict[str, tuple[int, int, int, int]] | None = None) -> trimesh.Trimesh:
@@ -349,7 +457,8 @@ def build_mesh(attrs: Attrs, colours: dict[str, tuple[int, int, int, int]] | Non
     for part in build_parts(attrs):  # freshly built, so colour in place
         mesh = part.mesh
         override = (colours or {}).get(part.name)
-        mesh.visual.face_colors = override if override is not None else shade(attrs.colour, part.accent)
+        colour = shade(part.paint, False) if part.paint else shade(attrs.colour, part.accent)
+        mesh.visual.face_colors = override if override is not None else colour
         meshes.append(mesh)
     mesh = trimesh.util.concatenate(meshes)
     return mesh.apply_transform(Z_UP_TO_Y_UP)
