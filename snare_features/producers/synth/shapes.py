@@ -391,27 +391,29 @@ def sticker_part(attrs: Attrs, parts: list[Part]) -> Part:
     cameras = (lo + hi) / 2 + DISTANCE * longest * np.stack([ring_direction(v) for v in (*shown, *hidden)])
     thickness = 0.008 * longest
     best_key, best = None, None
-    for scale in (1.0, 0.75, 0.5, 0.35, 0.25):
-        for aspect in (1, 2, 3):
-            size = np.array([1.0, 1.0 / aspect]) * STICKER_SIZE * scale * longest  # along y, along z
-            centres, face, flat, clear = _face_patches(body, rays, sign, size, side_box)
-            keep = np.flatnonzero(~np.isnan(face))
-            if not len(keep):
-                continue
-            offsets = np.array([(0, 0), (-0.3, -0.3), (-0.3, 0.3), (0.3, -0.3), (0.3, 0.3)]) * size
-            x = face[keep] + sign * (thickness + 1e-3 * longest)
-            points = np.concatenate([np.column_stack([np.full(len(offsets), x[k]), centres[i] + offsets])
-                                     for k, i in enumerate(keep)])
-            origins = np.repeat(points, len(cameras), axis=0)
-            towards = np.tile(cameras, (len(points), 1)) - origins
-            blocked = rays.intersects_any(origins, towards / np.linalg.norm(towards, axis=1, keepdims=True))
-            seen = (~blocked).reshape(len(keep), len(offsets), len(cameras)).sum(1)  # points seen, per camera
-            for row, i in enumerate(keep):  # cameras: the facing views, then the opposite ones (the middle direct)
-                facing, opposite = seen[row, :len(shown)], seen[row, len(shown):]
-                key = (bool(clear[i]), opposite[1] == 0, min(int(facing.sum()), 12) - 2 * int(opposite.sum()),
-                       bool(flat[i]), float(size.prod()), -float(np.linalg.norm(centres[i] - middle)))
-                if best_key is None or key > best_key:
-                    best_key, best = key, (size, centres[i], float(face[i]))
+    shapes = sorted(((s, a) for s in (1.0, 0.75, 0.5, 0.35, 0.25) for a in (1, 2, 3)), key=lambda p: -p[0] ** 2 / p[1])
+    for scale, aspect in shapes:  # largest first, so a perfect place ends the search
+        if best_key is not None and best_key[:4] == (True, True, 12, True):
+            break  # nothing smaller can beat a clear, hidden, well-seen, flat place: the rest would only cost rays
+        size = np.array([1.0, 1.0 / aspect]) * STICKER_SIZE * scale * longest  # along y, along z
+        centres, face, flat, clear = _face_patches(body, rays, sign, size, side_box)
+        keep = np.flatnonzero(~np.isnan(face))
+        if not len(keep):
+            continue
+        offsets = np.array([(0, 0), (-0.3, -0.3), (-0.3, 0.3), (0.3, -0.3), (0.3, 0.3)]) * size
+        x = face[keep] + sign * (thickness + 1e-3 * longest)
+        points = np.concatenate([np.column_stack([np.full(len(offsets), x[k]), centres[i] + offsets])
+                                 for k, i in enumerate(keep)])
+        origins = np.repeat(points, len(cameras), axis=0)
+        towards = np.tile(cameras, (len(points), 1)) - origins
+        blocked = rays.intersects_any(origins, towards / np.linalg.norm(towards, axis=1, keepdims=True))
+        seen = (~blocked).reshape(len(keep), len(offsets), len(cameras)).sum(1)  # points seen, per camera
+        for row, i in enumerate(keep):  # cameras: the facing views, then the opposite ones (the middle direct)
+            facing, opposite = seen[row, :len(shown)], seen[row, len(shown):]
+            key = (bool(clear[i]), opposite[1] == 0, min(int(facing.sum()), 12) - 2 * int(opposite.sum()),
+                   bool(flat[i]), float(size.prod()), -float(np.linalg.norm(centres[i] - middle)))
+            if best_key is None or key > best_key:
+                best_key, best = key, (size, centres[i], float(face[i]))
     if best is None:  # no ray met it (a few thin rods): the outermost vertex on that side
         x, y, z = body.vertices[np.argmax(sign * body.vertices[:, 0])]
         best = (np.full(2, STICKER_SIZE * 0.25 * longest), np.array([y, z]), float(x))
