@@ -87,7 +87,8 @@ def test_the_stickers_side_is_read_from_the_views_of_the_part_and_not_from_the_v
     rows = by_name(image_probes(records, features, ids, views))
     table = format_probes(list(rows.values()))
     assert rows[STICKER_SHOWN]["accuracy"] >= 0.95 and rows[STICKER_POOLED]["accuracy"] <= 0.65, table
-    assert rows[STICKER_POOLED]["n"] == sum(records[i]["side"] and records[i]["split"] != "train" for i in ids)
+    held_families = {r["family"] for r in records.values() if r["split"] != "train" and r["side"]}
+    assert rows[STICKER_POOLED]["n"] == 2 * len(held_families)  # one pair per family, both orders
 
 
 def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_category() -> None:

@@ -10,9 +10,9 @@ Each probe is an L2 logistic regression fitted on train objects (or train descri
 - images, one view at a time: the one-sided part at every view position, and summarised over the views that show it
   (``SIDE_SHOWN_IN``) and those that hide it (``SIDE_HIDDEN_IN``): a feature that carries the part only where it is
   visible is what the paper's view context needs;
-- the sticker beside or opposite the one-sided part (objects that have the part), from the views averaged and from
-  the views that show the part (where the sticker shows too exactly when it is beside it): what a view-by-view
-  model can read and a pooled one may not;
+- the sticker beside or opposite the one-sided part (pairs of objects with the part that differ only in it), from
+  the views averaged and from the views that show the part (where the sticker shows too exactly when it is beside
+  it): what a view-by-view model can read and a pooled one may not;
 - texts (pooled embedding, and the token features MAGiC reads, averaged): what each kind of description says.
 """
 
@@ -34,8 +34,8 @@ HELD_OUT = ("val", "test")
 PAIR_WORDS = {"height": "taller", "width": "wider", "count": "more parts"}
 L2_GRID = (1e-3, 1e-2, 1e-1, 1.0)
 SHOWN, HIDDEN = "image, views that show it: side", "image, views that hide it: side"
-STICKER_POOLED = "image: sticker beside the one-sided part"
-STICKER_SHOWN = "image, views that show the part: sticker beside it"
+STICKER_POOLED = "image pair: sticker beside the one-sided part"
+STICKER_SHOWN = "image pair, views that show the part: sticker beside it"
 
 
 def fit_probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, l2: float = 1e-3) -> np.ndarray:
@@ -138,16 +138,24 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
 
 def sticker_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str], views: list[int], held: np.ndarray,
                    family: np.ndarray) -> list[dict[str, Any]]:
-    """Whether the sticker is on the one-sided part's side, for the objects that have the part (benchmarks of
-    generator version 3 on): from the views averaged, and from each view that shows the part, summarised."""
-    keep = np.array([bool(objects[i]["side"]) and objects[i].get("sticker") in (1, -1) for i in ids])
-    if not keep.any():
+    """Whether the sticker is on the one-sided part's side (benchmarks of generator version 3 on), for the pairs the
+    descriptions ask about: two objects of a family with the part that differ only in the sticker's face, from the
+    difference of their features (both orders), views averaged and view by view over the views that show the part.
+    Pairs, not objects: a family's objects mostly share one sticker, so an object probe would learn families."""
+    row = {i: k for k, i in enumerate(ids)}
+    pairs = [(a, b) for a, b in combinations(ids, 2) if objects[a]["family"] == objects[b]["family"]
+             and objects[a]["side"] and objects[b]["side"] and {objects[a].get("sticker"), objects[b].get("sticker")}
+             == {1, -1} and all(objects[a][k] == objects[b][k] for k in Attrs.__dataclass_fields__ if k != "sticker")]
+    if not pairs:
         return []
-    beside = np.array([str(objects[i].get("sticker") == 1) for i in ids])[keep]
-    x, h, g = images[keep], held[keep], family[keep]
+    pairs += [(b, a) for a, b in pairs]
+    first, second = np.array([row[a] for a, _ in pairs]), np.array([row[b] for _, b in pairs])
+    beside = np.array([objects[a]["sticker"] == 1 for a, _ in pairs])
+    h, g = held[first], family[first]
     positions = [k for k, v in enumerate(views) if v in SIDE_SHOWN_IN]
-    per_view = [score(f"image view {k}: sticker beside it", x[:, k], beside, h, g) for k in positions]
-    return [score(STICKER_POOLED, x.mean(1), beside, h, g),
+    diff = images[first] - images[second]
+    per_view = [score(f"image pair view {k}: sticker beside it", diff[:, k], beside, h, g) for k in positions]
+    return [score(STICKER_POOLED, diff.mean(1), beside, h, g),
             summary_row(f"{STICKER_SHOWN} (view {', '.join(map(str, positions))})", per_view)]
 
 
