@@ -50,15 +50,20 @@ def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_s
     assert all(r["accuracy"] is None or 0 <= r["accuracy"] <= 1 for r in rows.values())
 
 
-def test_the_probe_sees_a_part_from_the_views_that_show_it_and_chance_from_the_one_that_hides_it() -> None:
-    """Features of the default benchmark's objects that carry the one-sided part exactly where the generator says a
-    view shows it (plus noise): the probe reads it from those views and is at chance from the view that hides it."""
+def noise_features() -> tuple[dict[str, dict], list[str], list[int], np.ndarray]:
+    """The default benchmark's object records, their ids, SNARE's 8 ring views and noise features (objects x views x
+    6) for a test to write what it knows into."""
     objects, _ = make_benchmark(320, seed=0)
     records = {o.object_id: {"split": o.split, "family": o.family, **vars(o.attrs)} for o in objects}
     ids = list(records)
-    rng = np.random.default_rng(0)
     views = list(range(6, 14))
-    features = rng.standard_normal((len(ids), len(views), 6))
+    return records, ids, views, np.random.default_rng(0).standard_normal((len(ids), len(views), 6))
+
+
+def test_the_probe_sees_a_part_from_the_views_that_show_it_and_chance_from_the_one_that_hides_it() -> None:
+    """Features of the default benchmark's objects that carry the one-sided part exactly where the generator says a
+    view shows it (plus noise): the probe reads it from those views and is at chance from the view that hides it."""
+    records, ids, views, features = noise_features()
     side = np.array([records[i]["side"] for i in ids], dtype=float)
     for k, v in enumerate(views):
         if v in SIDE_SHOWN_IN:
@@ -73,12 +78,7 @@ def test_the_stickers_side_is_read_from_the_views_of_the_part_and_not_from_the_v
     """Features that carry the one-sided part and the sticker exactly where the generator says a view shows them:
     the views of the part tell whether the sticker is beside it, the mean of the views cannot (either face is seen
     from three views), which is why the sticker's pairs need a model that reads views, not their mean."""
-    objects, _ = make_benchmark(320, seed=0)
-    records = {o.object_id: {"split": o.split, "family": o.family, **vars(o.attrs)} for o in objects}
-    ids = list(records)
-    rng = np.random.default_rng(0)
-    views = list(range(6, 14))
-    features = rng.standard_normal((len(ids), len(views), 6))
+    records, ids, views, features = noise_features()
     for n, i in enumerate(ids):
         facing, _ = sticker_visible_in(records[i]["sticker"])
         for k, v in enumerate(views):

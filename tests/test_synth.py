@@ -283,18 +283,25 @@ def test_synth_into_a_folder_that_is_not_ours_is_refused_and_nothing_is_overwrit
     assert sorted(p.name for p in out.rglob("*")) == ["folds", "objects.json", "train.json"]
 
 
-def test_one_sided_part_descriptions_are_of_pairs_that_differ_in_nothing_else() -> None:
-    """View context is tested where only the views that show the one-sided part tell the pair apart: every entry
-    about it is a same-family pair differing in that part alone, and every family holds such a pair."""
+def pairs_described_by(kind: str) -> tuple[list, dict, list[dict]]:
+    """The default benchmark's objects, by id, and its entries of `kind`, each checked to be a same-family pair that
+    differs in that attribute alone."""
     from snare_features.producers.synth.language import differing
 
     objects, folds = make_benchmark(320, seed=0)
     by_id = {o.object_id: o for o in objects}
-    side = [e for entries in folds.values() for e in entries if e["kind"] == "side"]
-    assert side
-    for e in side:
+    entries = [e for split in folds.values() for e in split if e["kind"] == kind]
+    assert entries
+    for e in entries:
         a, b = (by_id[o] for o in e["objects"])
-        assert a.family == b.family and differing(a.attrs, b.attrs) == ["side"], e
+        assert a.family == b.family and differing(a.attrs, b.attrs) == [kind], e
+    return objects, by_id, entries
+
+
+def test_one_sided_part_descriptions_are_of_pairs_that_differ_in_nothing_else() -> None:
+    """View context is tested where only the views that show the one-sided part tell the pair apart: every entry
+    about it is a same-family pair differing in that part alone, and every family holds such a pair."""
+    objects, by_id, side = pairs_described_by("side")
     families = {o.family for o in objects}
     with_pair = {by_id[e["objects"][0]].family for e in side}
     assert with_pair == families
@@ -303,15 +310,9 @@ def test_one_sided_part_descriptions_are_of_pairs_that_differ_in_nothing_else() 
 def test_sticker_descriptions_are_of_pairs_with_the_part_that_differ_only_in_the_stickers_side() -> None:
     """The test of view context no pooling passes: every entry about the sticker is a same-family pair, both with
     the one-sided part, differing in the sticker's face alone, and every family of 3 or more holds such a pair."""
-    from snare_features.producers.synth.language import differing
-
-    objects, folds = make_benchmark(320, seed=0)
-    by_id = {o.object_id: o for o in objects}
-    sticker = [e for entries in folds.values() for e in entries if e["kind"] == "sticker"]
-    assert sticker
+    objects, by_id, sticker = pairs_described_by("sticker")
     for e in sticker:
         a, b = (by_id[o] for o in e["objects"])
-        assert a.family == b.family and differing(a.attrs, b.attrs) == ["sticker"], e
         assert a.attrs.side and b.attrs.side and {a.attrs.sticker, b.attrs.sticker} == {1, -1}, e
     sizes = {f: sum(o.family == f for o in objects) for f in {o.family for o in objects}}
     assert {by_id[e["objects"][0]].family for e in sticker} == {f for f, n in sizes.items() if n >= 3}
