@@ -167,7 +167,10 @@ def kib(field):
     return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith(field))
 
 reference = enc.tokenizer([mixed[:200_000]])  # a prefix short enough to tokenise in full
+tokenizer, handed = enc.tokenizer, []  # the characters each text hands the tokenizer: the work, whatever the load
+enc.tokenizer = lambda texts, *args, **kwargs: (handed.extend(map(len, texts)), tokenizer(texts, *args, **kwargs))[1]
 for name, text in (("mixed", mixed), ("giant", giant)):
+    handed.clear()
     open("/proc/self/clear_refs", "w").write("5")  # restart the peak-RSS count here
     before = kib("VmRSS:")
     start = time.perf_counter()
@@ -180,13 +183,16 @@ for name, text in (("mixed", mixed), ("giant", giant)):
         cap(text, enc.text_char_cap)[0]])[0, :n].tolist()
     if name == "mixed":
         same = same and feats.token_ids[0, :n].tolist() == reference[0, :n].tolist()
-    print(name, round(seconds, 2), round(grown_mb, 1), feats.n_truncated, n, same, flush=True)
+    print(name, round(seconds, 2), round(grown_mb, 1), feats.n_truncated, n, same, max(handed) // enc.text_char_cap,
+          flush=True)
 """
 
 
 def test_10mb_texts_encode_in_seconds_with_little_memory():
     """A 10 MB annotation took 15 s (a 10 MB word: hours, 40 k characters of it already 20 s); now the
-    work stops after text_char_cap characters. Measured in a child process: peak RSS via VmHWM."""
+    work stops after text_char_cap characters. Measured in a child process: what reaches the tokenizer (at most
+    twice the cap with its whitespace, not 10 MB) and peak RSS via VmHWM; the seconds are printed, not asserted
+    (they follow the machine's load: 5.7 s for 2 s of work with 4 runnable processes on 2 cores)."""
     proc = subprocess.Popen([sys.executable, "-c", CHILD_10MB, str(TINY_CONFIG)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -199,7 +205,7 @@ def test_10mb_texts_encode_in_seconds_with_little_memory():
     assert proc.returncode == 0, err[-3000:]
     results = {line.split()[0]: line.split()[1:] for line in out.splitlines()}
     assert set(results) == {"mixed", "giant"}, out
-    for name, (seconds, grown_mb, truncated, length, same) in results.items():
-        assert float(seconds) < 5, (name, seconds)
+    for name, (seconds, grown_mb, truncated, length, same, handed_caps) in results.items():
+        assert int(handed_caps) < 2, (name, seconds, handed_caps)  # characters tokenised, in units of the cap
         assert float(grown_mb) < 100, (name, grown_mb)
         assert (truncated, length, same) == ("1", "77", "True"), name
