@@ -137,8 +137,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         say(
             f"[2/5] NO CLIP WEIGHTS: the encoder is a stand-in, a small open_clip model ({Path(cfg.model).name}) "
             f"trained from random init for {cfg.warmup_steps} steps with open_clip's contrastive loss and per-view "
-            f"heads that read the generator's ground truth (part, count, colour, one-sided part in view; dropped "
-            f"before features are written) on renders and descriptions of a separate corpus of "
+            f"heads that read the generator's ground truth (part, count, colour, one-sided part and sticker in view; "
+            f"dropped before features are written) on renders and descriptions of a separate corpus of "
             f"{cfg.pretrain_objects} other synthetic objects (seed {cfg.seed + 1000}, none of them in the "
             f"benchmark) plus the benchmark's TRAIN split; val and test objects are never seen. It is not CLIP; "
             f"accuracies are not comparable to the paper's."
