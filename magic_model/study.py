@@ -261,8 +261,9 @@ class Claim:
 
 CLAIMS = (
     Claim("view context on one-sided parts", "no-view-context", ("side",)),
-    # only a view that shows the one-sided part and the sticker together says they are on one side: pooled views
-    # (MATCH's mean, the ablation's max over projected views) see both parts either way
+    # only a view that shows the one-sided part and the sticker together says they are on one side: the mean of
+    # the views (MATCH) holds both parts either way; the ablation's max over projected views can tell only through
+    # a projection that weighs both
     Claim("view context on the sticker's side against the one-sided part", "no-view-context", ("sticker",)),
     Claim("views, not their mean, on the sticker's side (vs MATCH)", "match", ("sticker",)),
     Claim("object context on comparatives and count comparisons", "no-object-context", ("size", "count-compare")),

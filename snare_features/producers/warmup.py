@@ -185,7 +185,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     target_rows = torch.tensor([row[t] for t in targets])
     distractor_rows = torch.tensor([row[d] for d in distractors])
     showing = [k for k, v in enumerate(cfg.views) if v in SIDE_SHOWN_IN]
-    is_side = np.array([k in VIEW_MATCHED_KINDS for k in kinds]) if cfg.show_described and showing \
+    view_matched = np.array([k in VIEW_MATCHED_KINDS for k in kinds]) if cfg.show_described and showing \
         else np.zeros(len(texts), bool)
     use_heads = bool(cfg.truth) and cfg.aux_weight > 0
     truth, heads = {}, torch.nn.ModuleDict()
@@ -204,8 +204,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         check_interrupt()
         pick_np = rng.choice(len(texts), size=min(cfg.batch_size, len(texts)), replace=False)
         view_np = rng.integers(0, len(cfg.views), size=len(pick_np))
-        side = is_side[pick_np]
-        view_np[side] = rng.choice(showing, size=int(side.sum())) if side.any() else view_np[side]
+        matched = view_matched[pick_np]
+        view_np[matched] = rng.choice(showing, size=int(matched.sum())) if matched.any() else view_np[matched]
         pick, view = torch.from_numpy(pick_np), torch.from_numpy(view_np)
         rows = torch.cat([target_rows[pick], distractor_rows[pick]])
         views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said

@@ -16,11 +16,7 @@ from itertools import combinations
 
 import numpy as np
 
-from snare_features.producers.synth.language import (
-    ALONE_ATTRIBUTES,
-    describe_with_kind,
-    differing,
-)
+from snare_features.producers.synth.language import ALONE_ATTRIBUTES, describe_with_kind, differing
 from snare_features.producers.synth.shapes import CATEGORIES, PALETTE, Attrs
 
 FAMILY_SIZE = 7  # a base, its one-sided-part variant, the sticker variant and four others (make_family)

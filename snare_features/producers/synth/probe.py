@@ -133,24 +133,23 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
     for name, chosen in ((SHOWN, SIDE_SHOWN_IN), (HIDDEN, SIDE_HIDDEN_IN)):  # named by view position, like the rows
         positions = [k for k, v in enumerate(views) if v in chosen]
         rows.append(summary_row(f"{name} (view {', '.join(map(str, positions))})", [per_view[k] for k in positions]))
-    return rows + sticker_probes(objects, images, ids, views, held, family) + per_view
+    return rows + sticker_probes(objects, attrs, images, ids, views, held, family) + per_view
 
 
-def sticker_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str], views: list[int], held: np.ndarray,
-                   family: np.ndarray) -> list[dict[str, Any]]:
+def sticker_probes(objects: dict[str, dict], attrs: dict[str, Attrs], images: np.ndarray, ids: list[str],
+                   views: list[int], held: np.ndarray, family: np.ndarray) -> list[dict[str, Any]]:
     """Whether the sticker is on the one-sided part's side (benchmarks of generator version 3 on), for the pairs the
     descriptions ask about: two objects of a family with the part that differ only in the sticker's face, from the
     difference of their features (both orders), views averaged and view by view over the views that show the part.
     Pairs, not objects: a family's objects mostly share one sticker, so an object probe would learn families."""
     row = {i: k for k, i in enumerate(ids)}
     pairs = [(a, b) for a, b in combinations(ids, 2) if objects[a]["family"] == objects[b]["family"]
-             and objects[a]["side"] and objects[b]["side"] and {objects[a].get("sticker"), objects[b].get("sticker")}
-             == {1, -1} and all(objects[a][k] == objects[b][k] for k in Attrs.__dataclass_fields__ if k != "sticker")]
+             and attrs[a].side and differing(attrs[a], attrs[b]) == ["sticker"]]
     if not pairs:
         return []
     pairs += [(b, a) for a, b in pairs]
     first, second = np.array([row[a] for a, _ in pairs]), np.array([row[b] for _, b in pairs])
-    beside = np.array([objects[a]["sticker"] == 1 for a, _ in pairs])
+    beside = np.array([attrs[a].sticker == 1 for a, _ in pairs])
     h, g = held[first], family[first]
     positions = [k for k, v in enumerate(views) if v in SIDE_SHOWN_IN]
     diff = images[first] - images[second]

@@ -364,8 +364,8 @@ def build_parts(attrs: Attrs) -> list[Part]:
 
 
 def ring_direction(view: int) -> np.ndarray:
-    """Unit vector from the object towards the camera of ring view 6..13, in the builders' Z-up frame (the renderer's
-    ``camera_poses`` turned back: its Y-up (x, y, z) is (x, -y, z) ... here (x, y, z) = (x_up, -z_up, y_up))."""
+    """Unit vector from the object towards the camera of ring view 6..13, in the builders' Z-up frame: the
+    renderer's ``camera_poses`` direction turned back by ``Z_UP_TO_Y_UP`` (here x = x_up, y = -z_up, z = y_up)."""
     from snare_features.producers.render import ELEVATION_DEG
 
     el, az = np.radians(ELEVATION_DEG), np.radians(45.0 * (view - 6))
