@@ -218,8 +218,8 @@ def test_meshes_are_y_up_with_face_colours(bench: Path) -> None:
     assert mesh.visual.kind == "face"
     found = {tuple(int(v) for v in c) for c in np.unique(mesh.visual.face_colors, axis=0)}
     main, accent = (tuple(int(v) for v in shade(record["colour"], a)) for a in (False, True))
-    stickers = {tuple(int(v) for v in shade(c, False)) for c in STICKER_PAINT}
-    assert main in found and found <= {main, accent} | stickers and len(found & stickers) == 1
+    sticker = (*STICKER_PAINT, 255)
+    assert {main, sticker} <= found <= {main, accent, sticker}
     assert mesh.bounds[0][1] == pytest.approx(0.0, abs=1e-6)  # stands on y = 0
 
 

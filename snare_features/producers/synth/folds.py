@@ -45,8 +45,9 @@ class SynthObject:
 
 # bump when a shape builder, the palette or the mix of pairs and descriptions changes (2: every family has a pair
 # differing only in the one-sided part, and only such pairs are described by it; more count comparisons. 3: every
-# object has a sticker on its +X or -X face, every family a pair differing only in its side, families of 7)
-GENERATOR_VERSION = 3
+# object has a sticker on its +X or -X face, every family a pair differing only in its side, families of 7. 4: the
+# sticker is cyan, a colour outside the palette)
+GENERATOR_VERSION = 4
 
 
 def object_id(attrs: Attrs) -> str:

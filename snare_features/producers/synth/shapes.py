@@ -41,7 +41,9 @@ SIDE_SHOWN_IN = (7, 8, 9)
 SIDE_HIDDEN_IN = (12,)
 STICKER = "sticker"  # name of the sticker part: a flat square on the +X face (sticker=1) or the -X face (-1)
 STICKER_SIZE = 0.16  # its side, of the object's longest extent (renders scale that to 1): about 12 px at 96 px
-STICKER_PAINT = ("yellow", "blue")  # its colour; the second on a yellow object
+# its colour: one that no object has (cyan is outside the palette), so the sticker never reads as the object's colour
+# (yellow and blue stickers, generator 3, left the colour probe at 87.5 held out)
+STICKER_PAINT = (30, 205, 215)
 Z_UP_TO_Y_UP = rotation_matrix(-np.pi / 2, [1, 0, 0])
 
 
@@ -70,13 +72,13 @@ def sticker_visible_in(sticker: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
 
 @dataclass(frozen=True)
 class Part:
-    """A named piece of an object; accent pieces get a darker shade of the object's colour, a painted one the
-    palette colour it names."""
+    """A named piece of an object; accent pieces get a darker shade of the object's colour, a painted one the RGB
+    it names."""
 
     name: str
     mesh: trimesh.Trimesh
     accent: bool = False
-    paint: str | None = None
+    paint: tuple[int, int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -418,8 +420,7 @@ def sticker_part(attrs: Attrs, parts: list[Part]) -> Part:
         x, y, z = body.vertices[np.argmax(sign * body.vertices[:, 0])]
         best = (np.full(2, STICKER_SIZE * 0.25 * longest), np.array([y, z]), float(x))
     size, (y, z), x = best
-    paint = STICKER_PAINT[int(attrs.colour == STICKER_PAINT[0])]
-    return Part(STICKER, box((thickness, *size), (x + sign * thickness / 2, y, z)), paint=paint)
+    return Part(STICKER, box((thickness, *size), (x + sign * thickness / 2, y, z)), paint=STICKER_PAINT)
 
 
 def _face_patches(body: trimesh.Trimesh, rays: RayMeshIntersector, sign: float, size: np.ndarray,
@@ -459,7 +460,7 @@ def build_mesh(attrs: Attrs, colours: dict[str, tuple[int, int, int, int]] | Non
     for part in build_parts(attrs):  # freshly built, so colour in place
         mesh = part.mesh
         override = (colours or {}).get(part.name)
-        colour = shade(part.paint, False) if part.paint else shade(attrs.colour, part.accent)
+        colour = np.array([*part.paint, 255], np.uint8) if part.paint else shade(attrs.colour, part.accent)
         mesh.visual.face_colors = override if override is not None else colour
         meshes.append(mesh)
     mesh = trimesh.util.concatenate(meshes)
