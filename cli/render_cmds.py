@@ -64,6 +64,8 @@ def synth(
     render: Annotated[bool, typer.Option("--render/--no-render", help="Render the screenshots too.")] = True,
     size: Annotated[int, typer.Option("--size", min=8, help=SIZE_HELP)] = 224,
     backend: Annotated[str, typer.Option("--backend", help=BACKEND_HELP, callback=check_backend)] = "auto",
+    workers: Annotated[int, typer.Option(min=0, help="Processes (spawned) that build meshes and render them; 0 "
+                                                     "builds in this process and renders in one.")] = 1,
 ) -> None:
     """Write a procedural SNARE benchmark: parametric objects, adversarial pairs, visual and blind descriptions.
 
@@ -71,7 +73,7 @@ def synth(
 
     Val and test objects never appear in train; at least one category is unseen in training.
 
-    Rendering is incremental: a rerun renders only what is missing.
+    Meshes and renders are incremental: a rerun builds and renders only what is missing.
 
     Examples:
 
@@ -83,7 +85,8 @@ def synth(
 
     on_interrupt(f"finished files are kept in {out}; run the same command again to resume")
     try:
-        report = synthesize(out, n_objects=objects, seed=seed, render=render, size=size, backend=backend)
+        report = synthesize(out, n_objects=objects, seed=seed, render=render, size=size, backend=backend,
+                            workers=workers)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     typer.echo(f"objects {report.objects}, entries {report.entries}, unseen in train: {report.unseen_categories}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -42,6 +43,8 @@ class DemoConfig:
     epochs: int = 12
     lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
     workers: int = 1
+    # processes that build and render the meshes (spawned): the synth stage took 143 s in one on 2 cores
+    synth_workers: int = field(default_factory=lambda: min(os.cpu_count() or 1, 8))
     device: str = "auto"  # training and evaluation
     precision: str | None = "auto"  # training autocast (auto: the device's native precision, recorded concrete)
     progress: bool = True
@@ -126,7 +129,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     redone: list[str] = []  # the stages that did work (a rerun that finds everything done keeps the old timings)
     bench, folds = out / "benchmark", out / "benchmark" / "folds"
     say(f"[1/5] synthetic benchmark: {cfg.objects} objects, rendered at {cfg.render_size} px -> {bench}")
-    synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress)
+    synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress,
+               workers=cfg.synth_workers)
     lap("synth+render")
     pretrained = cfg.pretrained
     if pretrained is None:
@@ -148,7 +152,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             sources, truth = [(bench / "screenshots", folds / "train.json")], [bench / "objects.json"]
             if cfg.pretrain_objects:
                 synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=cfg.render_size,
-                           progress=cfg.progress)
+                           progress=cfg.progress, workers=cfg.synth_workers)
                 ids = json.loads((corpus / "objects.json").read_text()).keys()
                 if set(ids) & set(json.loads((bench / "objects.json").read_text())):
                     raise RuntimeError("the pretraining corpus shares objects with the benchmark")

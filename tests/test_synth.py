@@ -186,9 +186,10 @@ def test_val_and_test_spread_over_categories_and_the_unseen_one_weighs_least(n_o
 
 
 def test_same_seed_gives_identical_bytes_and_another_seed_other_ids(tmp_path: Path) -> None:
+    """Built in this process or in two spawned ones, the same seed gives the same bytes."""
     runs = [tmp_path / name for name in ("a", "b", "c")]
-    for out, seed in zip(runs, (5, 5, 6), strict=True):
-        synthesize(out, n_objects=25, seed=seed, render=False)
+    for out, seed, workers in zip(runs, (5, 5, 6), (0, 2, 0), strict=True):
+        synthesize(out, n_objects=25, seed=seed, render=False, workers=workers)
     files = sorted(p.relative_to(runs[0]) for p in runs[0].rglob("*") if p.is_file())
     assert len(files) == 25 + 7  # meshes; objects.json, train, val, test, test_answers, kinds.json; the marker
     assert sorted(p.relative_to(runs[1]) for p in runs[1].rglob("*") if p.is_file()) == files
@@ -256,6 +257,19 @@ def test_the_sticker_is_seen_from_the_views_on_its_side_and_hidden_from_the_oppo
         # a view on the +X side shows the one-sided part and the sticker together exactly when both are on +X
         together = [v for v in SIDE_SHOWN_IN if on_side[v - 6] >= 5 and on_sticker[v - 6] >= 2]
         assert bool(together) == (sticker == 1), (sticker, on_side, on_sticker)
+
+
+def test_a_rerun_builds_only_the_meshes_an_interrupted_run_left(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    synthesize(out, n_objects=20, seed=2, render=False)
+    meshes = sorted((out / "meshes").glob("*.ply"))
+    lost, kept = meshes[0], meshes[1:]
+    built = lost.read_bytes()
+    lost.unlink()  # as a kill between two meshes leaves it
+    stamps = [p.stat().st_mtime_ns for p in kept]
+    synthesize(out, n_objects=20, seed=2, render=False)
+    assert lost.read_bytes() == built
+    assert [p.stat().st_mtime_ns for p in kept] == stamps
 
 
 def test_synth_cli(tmp_path: Path) -> None:

@@ -11,6 +11,8 @@ byte-identical JSON and meshes.
 from __future__ import annotations
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -19,7 +21,7 @@ from tqdm import tqdm
 from snare_features.fileio import atomic_write, claim_folder
 from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.folds import SynthObject, make_benchmark
-from snare_features.producers.synth.shapes import CATEGORIES, build_mesh
+from snare_features.producers.synth.shapes import CATEGORIES, Attrs, build_mesh
 
 __all__ = ["KINDS_FILE", "SynthReport", "synthesize"]
 KINDS_FILE = "kinds.json"  # beside the folds: what each entry's description is about, entry by entry
@@ -55,6 +57,29 @@ def check_meshes_folder(folder: Path, ids: set[str]) -> None:
                          "use an empty --out folder")
 
 
+def write_mesh(attrs: Attrs, path: Path) -> None:
+    """Build one object's mesh and write it (atomically: a file there is a finished mesh)."""
+    atomic_write(path, build_mesh(attrs).export(file_type="ply"))
+
+
+def write_meshes(objects: list[SynthObject], folder: Path, workers: int, progress: bool) -> None:
+    """The meshes not yet written (an id names its mesh, so a file there is this object's finished mesh: a rerun
+    builds only what an interrupted one left), in ``workers`` spawned processes (0: in this one)."""
+    todo = [(o.attrs, folder / f"{o.object_id}.ply") for o in objects if not (folder / f"{o.object_id}.ply").exists()]
+    bar = tqdm(total=len(todo), desc="meshes", unit="obj", disable=not progress)
+    if workers > 0 and len(todo) > 1:
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            for _ in pool.map(write_mesh, *zip(*todo, strict=True), chunksize=8):
+                check_interrupt()
+                bar.update()
+    else:
+        for attrs, path in todo:
+            check_interrupt()
+            write_mesh(attrs, path)
+            bar.update()
+    bar.close()
+
+
 def synthesize(
     out: Path,
     n_objects: int = 100,
@@ -63,17 +88,18 @@ def synthesize(
     size: int = 224,
     backend: str = "auto",
     progress: bool = True,
+    workers: int = 0,
 ) -> SynthReport:
-    """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes)."""
+    """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes). Meshes
+    are built in ``workers`` spawned processes (0: in this one) and rendered in as many (at least one: rendering
+    keeps OpenGL out of this process)."""
     objects, folds = make_benchmark(n_objects, seed)
     out = claim_folder(out, "a synthetic benchmark", "synth")
     meshes = out / "meshes"
     check_meshes_folder(meshes, {o.object_id for o in objects})
     meshes.mkdir(parents=True, exist_ok=True)
     (out / "folds").mkdir(exist_ok=True)
-    for obj in tqdm(objects, desc="meshes", unit="obj", disable=not progress):
-        check_interrupt()
-        atomic_write(meshes / f"{obj.object_id}.ply", build_mesh(obj.attrs).export(file_type="ply"))
+    write_meshes(objects, meshes, workers, progress)
     dump_json(out / "objects.json", {o.object_id: object_record(o) for o in objects})
     for split in ("train", "val"):
         dump_json(out / "folds" / f"{split}.json", [{k: v for k, v in e.items() if k != "kind"} for e in folds[split]])
@@ -92,5 +118,5 @@ def synthesize(
         from snare_features.producers.render import render_meshes
 
         report.render_failures = render_meshes(meshes, out / "screenshots", size=size, backend=backend,
-                                               progress=progress).failed
+                                               progress=progress, workers=max(workers, 1)).failed
     return report

@@ -46,7 +46,8 @@ class SynthObject:
 # bump when a shape builder, the palette or the mix of pairs and descriptions changes (2: every family has a pair
 # differing only in the one-sided part, and only such pairs are described by it; more count comparisons. 3: every
 # object has a sticker on its +X or -X face, every family a pair differing only in its side, families of 7. 4: the
-# sticker is cyan, a colour outside the palette)
+# sticker is cyan, a colour outside the palette; each split deals out its families' colours, and counts per
+# category, evenly)
 GENERATOR_VERSION = 4
 
 
@@ -58,19 +59,36 @@ def object_id(attrs: Attrs) -> str:
     return hashlib.sha256(f"snare-synth/{record}".encode()).hexdigest()[:32]
 
 
-def sample_base(rng: np.random.Generator, category: str) -> Attrs:
-    """A random object of a category (floats rounded so the JSON and the mesh agree exactly)."""
+def sample_base(rng: np.random.Generator, category: str, colour: str, count: int) -> Attrs:
+    """A random object of a category with the colour and count given (``balanced_draws``; floats rounded so the JSON
+    and the mesh agree exactly)."""
     cat = CATEGORIES[category]
     return Attrs(
         category=category,
         height=round(float(rng.uniform(*cat.height)), 4),
         width=round(float(rng.uniform(*cat.width)), 4),
-        count=int(rng.choice(cat.counts)),
+        count=count,
         part=bool(rng.random() < 0.5),
         side=bool(rng.random() < 0.5),
-        colour=str(rng.choice(list(PALETTE))),
+        colour=colour,
         sticker=int(rng.choice([1, -1])),
     )
+
+
+def balanced_draws(rng: np.random.Generator, groups: list[str], values: dict[str, list]) -> list:
+    """A value per item, each group (``values[group]`` are its choices) dealing its choices out in seeded
+    shuffles, a fresh shuffle every len(choices) items: within a group every value comes up as often as the others,
+    within one. A family's colour and count are drawn this way per split (and category, for counts), so the split
+    a probe is fitted on holds every colour and count the others hold: independent draws left seed 0's 32 train
+    families with 1 pink and 2 orange objects of 225, and the colour probe at 90.6 % held out, its misses all pink
+    and orange."""
+    dealt: dict[str, list] = {}
+    out = []
+    for group in groups:
+        if not dealt.get(group):
+            dealt[group] = [values[group][int(i)] for i in rng.permutation(len(values[group]))]
+        out.append(dealt[group].pop())
+    return out
 
 
 def vary(rng: np.random.Generator, base: Attrs, attribute: str) -> Attrs:
@@ -105,13 +123,13 @@ def family_sizes(n_objects: int) -> list[int]:
     return sizes
 
 
-def make_family(rng: np.random.Generator, category: str, size: int) -> list[Attrs]:
+def make_family(rng: np.random.Generator, category: str, size: int, colour: str, count: int) -> list[Attrs]:
     """A base object and size - 1 variants, each changing a different attribute: always the one-sided part, so the
     family holds a pair that differs in it alone, then (size 3 on) the sticker's side of whichever of those two has
     the one-sided part, so it holds a pair of objects with the part that differ only in the sticker's side, then
     the count, the height or the width, the part and the colour, as far as the size goes: a split of a few
     families holds every kind of description."""
-    base = sample_base(rng, category)
+    base = sample_base(rng, category, colour, count)
     family = [base, vary(rng, base, "side")] if size >= 2 else [base]
     if size >= 3:
         family.append(vary(rng, family[0] if base.side else family[1], "sticker"))
@@ -191,10 +209,14 @@ def make_benchmark(n_objects: int, seed: int) -> tuple[list[SynthObject], dict[s
     sizes = family_sizes(n_objects)
     categories = [order[i % len(order)] for i in range(len(sizes))]
     splits = assign_splits(rng, categories, unseen)
+    colours = balanced_draws(rng, splits, dict.fromkeys(splits, list(PALETTE)))
+    counts = balanced_draws(rng, [f"{s}/{c}" for s, c in zip(splits, categories, strict=True)],
+                            {f"{s}/{c}": list(CATEGORIES[c].counts) for s, c in zip(splits, categories, strict=True)})
     objects: list[SynthObject] = []
     folds: dict[str, list[dict]] = {"train": [], "val": [], "test": []}
     for family, (category, size, split) in enumerate(zip(categories, sizes, splits, strict=True)):
-        members = [SynthObject(object_id(attrs), attrs, family, split) for attrs in make_family(rng, category, size)]
+        attrs_list = make_family(rng, category, size, colours[family], int(counts[family]))
+        members = [SynthObject(object_id(attrs), attrs, family, split) for attrs in attrs_list]
         objects += members
         for a, b in combinations(members, 2):
             folds[split] += pair_entries(rng, a, b)
