@@ -185,6 +185,27 @@ def test_val_and_test_spread_over_categories_and_the_unseen_one_weighs_least(n_o
             assert max(seen.values()) - min(seen.values()) <= 1
 
 
+
+@pytest.mark.parametrize("n_objects, seed", [(320, 0), (320, 1), (800, 0)])
+def test_every_split_deals_out_colours_and_counts_evenly(n_objects: int, seed: int) -> None:
+    """A probe or a model fitted on train meets in val and test only colours and counts train holds about as often
+    as the others: families' base colours per split, and base counts per split and category, differ by one at most."""
+    from collections import Counter
+
+    objects, _ = make_benchmark(n_objects, seed)
+    bases = [o for k, o in enumerate(objects) if k == 0 or objects[k - 1].family != o.family]
+    for split in ("train", "val", "test"):
+        colours = Counter(o.attrs.colour for o in bases if o.split == split)
+        if len(colours) == len(PALETTE):
+            assert max(colours.values()) - min(colours.values()) <= 1, (split, colours)
+        else:  # fewer families than colours: no colour twice
+            assert max(colours.values()) == 1, (split, colours)
+        for category, cat in CATEGORIES.items():
+            counts = Counter(o.attrs.count for o in bases if o.split == split and o.attrs.category == category)
+            if counts:
+                spread = [counts.get(c, 0) for c in cat.counts]
+                assert max(spread) - min(spread) <= 1, (split, category, counts)
+
 def test_same_seed_gives_identical_bytes_and_another_seed_other_ids(tmp_path: Path) -> None:
     """Built in this process or in two spawned ones, the same seed gives the same bytes."""
     runs = [tmp_path / name for name in ("a", "b", "c")]
