@@ -200,6 +200,10 @@ def test_every_split_deals_out_colours_and_counts_evenly(n_objects: int, seed: i
             assert max(colours.values()) - min(colours.values()) <= 1, (split, colours)
         else:  # fewer families than colours: no colour twice
             assert max(colours.values()) == 1, (split, colours)
+        sized = [b for b in bases if b.split == split and sum(o.family == b.family for o in objects) >= 5]
+        sizes = Counter("height" if any(o.family == b.family and o.attrs.height != b.attrs.height for o in objects)
+                        else "width" for b in sized)  # families of 5 on hold a height or a width variant
+        assert abs(sizes["height"] - sizes["width"]) <= 1, (split, sizes)
         for category, cat in CATEGORIES.items():
             counts = Counter(o.attrs.count for o in bases if o.split == split and o.attrs.category == category)
             if counts:

@@ -46,8 +46,8 @@ class SynthObject:
 # bump when a shape builder, the palette or the mix of pairs and descriptions changes (2: every family has a pair
 # differing only in the one-sided part, and only such pairs are described by it; more count comparisons. 3: every
 # object has a sticker on its +X or -X face, every family a pair differing only in its side, families of 7. 4: the
-# sticker is cyan, a colour outside the palette; each split deals out its families' colours, and counts per
-# category, evenly)
+# sticker is cyan, a colour outside the palette; each split deals out its families' colours, size attributes, and
+# counts per category, evenly)
 GENERATOR_VERSION = 4
 
 
@@ -78,10 +78,10 @@ def sample_base(rng: np.random.Generator, category: str, colour: str, count: int
 def balanced_draws(rng: np.random.Generator, groups: list[str], values: dict[str, list]) -> list:
     """A value per item, each group (``values[group]`` are its choices) dealing its choices out in seeded
     shuffles, a fresh shuffle every len(choices) items: within a group every value comes up as often as the others,
-    within one. A family's colour and count are drawn this way per split (and category, for counts), so the split
-    a probe is fitted on holds every colour and count the others hold: independent draws left seed 0's 32 train
-    families with 1 pink and 2 orange objects of 225, and the colour probe at 90.6 % held out, its misses all pink
-    and orange."""
+    within one. A family's colour, count and size attribute (height or width) are drawn this way per split (and
+    category, for counts), so the split a probe is fitted on holds every colour and count the others hold:
+    independent draws left seed 0's 32 train families with 1 pink and 2 orange objects of 225, and the colour probe
+    at 90.6 % held out, its misses all pink and orange."""
     dealt: dict[str, list] = {}
     out = []
     for group in groups:
@@ -123,7 +123,8 @@ def family_sizes(n_objects: int) -> list[int]:
     return sizes
 
 
-def make_family(rng: np.random.Generator, category: str, size: int, colour: str, count: int) -> list[Attrs]:
+def make_family(rng: np.random.Generator, category: str, size: int, colour: str, count: int,
+                size_attribute: str) -> list[Attrs]:
     """A base object and size - 1 variants, each changing a different attribute: always the one-sided part, so the
     family holds a pair that differs in it alone, then (size 3 on) the sticker's side of whichever of those two has
     the one-sided part, so it holds a pair of objects with the part that differ only in the sticker's side, then
@@ -133,7 +134,6 @@ def make_family(rng: np.random.Generator, category: str, size: int, colour: str,
     family = [base, vary(rng, base, "side")] if size >= 2 else [base]
     if size >= 3:
         family.append(vary(rng, family[0] if base.side else family[1], "sticker"))
-    size_attribute = str(rng.choice(["height", "width"]))
     others = ["count", size_attribute, "part", "colour"][: max(0, size - 3)]  # every kind in every full family
     return family + [vary(rng, base, a) for a in others]
 
@@ -212,10 +212,11 @@ def make_benchmark(n_objects: int, seed: int) -> tuple[list[SynthObject], dict[s
     colours = balanced_draws(rng, splits, dict.fromkeys(splits, list(PALETTE)))
     counts = balanced_draws(rng, [f"{s}/{c}" for s, c in zip(splits, categories, strict=True)],
                             {f"{s}/{c}": list(CATEGORIES[c].counts) for s, c in zip(splits, categories, strict=True)})
+    size_attributes = balanced_draws(rng, splits, dict.fromkeys(splits, ["height", "width"]))
     objects: list[SynthObject] = []
     folds: dict[str, list[dict]] = {"train": [], "val": [], "test": []}
     for family, (category, size, split) in enumerate(zip(categories, sizes, splits, strict=True)):
-        attrs_list = make_family(rng, category, size, colours[family], int(counts[family]))
+        attrs_list = make_family(rng, category, size, colours[family], int(counts[family]), size_attributes[family])
         members = [SynthObject(object_id(attrs), attrs, family, split) for attrs in attrs_list]
         objects += members
         for a, b in combinations(members, 2):
