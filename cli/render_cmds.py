@@ -64,8 +64,8 @@ def synth(
     render: Annotated[bool, typer.Option("--render/--no-render", help="Render the screenshots too.")] = True,
     size: Annotated[int, typer.Option("--size", min=8, help=SIZE_HELP)] = 224,
     backend: Annotated[str, typer.Option("--backend", help=BACKEND_HELP, callback=check_backend)] = "auto",
-    workers: Annotated[int, typer.Option(min=0, help="Processes (spawned) that build meshes and render them; 0 "
-                                                     "builds in this process and renders in one.")] = 1,
+    workers: Annotated[int, typer.Option(min=0, help="Processes (spawned) that build meshes and render them; 0 or 1 "
+                                                     "build in this process and render in one.")] = 1,
 ) -> None:
     """Write a procedural SNARE benchmark: parametric objects, adversarial pairs, visual and blind descriptions.
 

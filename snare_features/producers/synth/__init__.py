@@ -64,10 +64,10 @@ def write_mesh(attrs: Attrs, path: Path) -> None:
 
 def write_meshes(objects: list[SynthObject], folder: Path, workers: int, progress: bool) -> None:
     """The meshes not yet written (an id names its mesh, so a file there is this object's finished mesh: a rerun
-    builds only what an interrupted one left), in ``workers`` spawned processes (0: in this one)."""
+    builds only what an interrupted one left), in ``workers`` spawned processes (0 or 1: in this one)."""
     todo = [(o.attrs, folder / f"{o.object_id}.ply") for o in objects if not (folder / f"{o.object_id}.ply").exists()]
     bar = tqdm(total=len(todo), desc="meshes", unit="obj", disable=not progress)
-    if workers > 0 and len(todo) > 1:
+    if workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
             for _ in pool.map(write_mesh, *zip(*todo, strict=True), chunksize=8):
                 check_interrupt()
@@ -91,8 +91,8 @@ def synthesize(
     workers: int = 0,
 ) -> SynthReport:
     """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes). Meshes
-    are built in ``workers`` spawned processes (0: in this one) and rendered in as many (at least one: rendering
-    keeps OpenGL out of this process)."""
+    are built in ``workers`` spawned processes (0 or 1: in this one) and rendered in as many (at least one:
+    rendering keeps OpenGL out of this process)."""
     objects, folds = make_benchmark(n_objects, seed)
     out = claim_folder(out, "a synthetic benchmark", "synth")
     meshes = out / "meshes"
