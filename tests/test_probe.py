@@ -92,16 +92,17 @@ def test_the_stickers_side_is_read_from_the_views_of_the_part_and_not_from_the_v
 
 
 def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_category() -> None:
-    """Features that carry the count in a channel of each category's own: the probe reads it for the held-out
-    objects of categories it was fitted on and not for the unseen category's, whose channel it never saw."""
+    """Features that carry the count in channels of each category's own (one per count): the probe reads it for
+    the held-out objects of categories it was fitted on and not for the unseen category's, whose channels it never
+    saw."""
     objects, _ = make_benchmark(320, seed=0)
     records = {o.object_id: {"split": o.split, "family": o.family, **vars(o.attrs)} for o in objects}
     ids = list(records)
-    categories = sorted({r["category"] for r in records.values()})
+    channels = sorted({(r["category"], r["count"]) for r in records.values()})
     rng = np.random.default_rng(0)
-    features = 0.05 * rng.standard_normal((len(ids), 8, len(categories)))
+    features = 0.05 * rng.standard_normal((len(ids), 8, len(channels)))
     for n, i in enumerate(ids):
-        features[n, :, categories.index(records[i]["category"])] += records[i]["count"]
+        features[n, :, channels.index((records[i]["category"], records[i]["count"]))] += 1.0
     rows = by_name(image_probes(records, features, ids))
     seen, unseen = rows["image: count, categories in train"], rows["image: count, categories not in train"]
     table = format_probes(list(rows.values()))
