@@ -39,11 +39,13 @@ class DemoConfig:
     warmup_steps: int = 2200
     pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
     # At 20 epochs MAGiC's best validation came at epoch 9, MATCH's at 7 (the LR is constant after its warm-up, so a
-    # 12-epoch run is the first 12 epochs of a 20-epoch one); 12 keeps `make demo` under 10 minutes
+    # 12-epoch run is the first 12 epochs of a 20-epoch one); 12 kept the 64-px demo near 10 minutes (the 96-px one
+    # takes about 26 here, mostly its warm-up: docs/demo.md)
     epochs: int = 12
     lr_warmup_steps: int = 100  # the paper's 10k steps are longer than the whole demo
     workers: int = 1
-    # processes that build and render the meshes (spawned): the synth stage took 143 s in one on 2 cores
+    # processes that build and render the meshes (spawned): with 2, the benchmark took 35.8 s and the corpus 64.3 s
+    # here, against 143 s for both in one (2026-12-22)
     synth_workers: int = field(default_factory=lambda: min(os.cpu_count() or 1, 8))
     device: str = "auto"  # training and evaluation
     precision: str | None = "auto"  # training autocast (auto: the device's native precision, recorded concrete)

@@ -185,11 +185,11 @@ def test_val_and_test_spread_over_categories_and_the_unseen_one_weighs_least(n_o
             assert max(seen.values()) - min(seen.values()) <= 1
 
 
-
 @pytest.mark.parametrize("n_objects, seed", [(320, 0), (320, 1), (800, 0)])
 def test_every_split_deals_out_colours_and_counts_evenly(n_objects: int, seed: int) -> None:
-    """A probe or a model fitted on train meets in val and test only colours and counts train holds about as often
-    as the others: families' base colours per split, and base counts per split and category, differ by one at most."""
+    """A probe or a model fitted on train meets in val and test only colours, counts and sizes train holds about as
+    often as the others: per split, families' base colours and their height / width variants, and base counts per
+    category, differ by one at most."""
     from collections import Counter
 
     objects, _ = make_benchmark(n_objects, seed)
@@ -209,6 +209,7 @@ def test_every_split_deals_out_colours_and_counts_evenly(n_objects: int, seed: i
             if counts:
                 spread = [counts.get(c, 0) for c in cat.counts]
                 assert max(spread) - min(spread) <= 1, (split, category, counts)
+
 
 def test_same_seed_gives_identical_bytes_and_another_seed_other_ids(tmp_path: Path) -> None:
     """Built in this process or in two spawned ones, the same seed gives the same bytes."""

@@ -210,8 +210,8 @@ def make_benchmark(n_objects: int, seed: int) -> tuple[list[SynthObject], dict[s
     categories = [order[i % len(order)] for i in range(len(sizes))]
     splits = assign_splits(rng, categories, unseen)
     colours = balanced_draws(rng, splits, dict.fromkeys(splits, list(PALETTE)))
-    counts = balanced_draws(rng, [f"{s}/{c}" for s, c in zip(splits, categories, strict=True)],
-                            {f"{s}/{c}": list(CATEGORIES[c].counts) for s, c in zip(splits, categories, strict=True)})
+    per_category = [f"{s}/{c}" for s, c in zip(splits, categories, strict=True)]
+    counts = balanced_draws(rng, per_category, {g: list(CATEGORIES[g.split("/")[1]].counts) for g in per_category})
     size_attributes = balanced_draws(rng, splits, dict.fromkeys(splits, ["height", "width"]))
     objects: list[SynthObject] = []
     folds: dict[str, list[dict]] = {"train": [], "val": [], "test": []}

@@ -41,8 +41,8 @@ SIDE_SHOWN_IN = (7, 8, 9)
 SIDE_HIDDEN_IN = (12,)
 STICKER = "sticker"  # name of the sticker part: a flat square on the +X face (sticker=1) or the -X face (-1)
 STICKER_SIZE = 0.16  # its side, of the object's longest extent (renders scale that to 1): about 12 px at 96 px
-# its colour: one that no object has (cyan is outside the palette), so the sticker never reads as the object's colour
-# (yellow and blue stickers, generator 3, left the colour probe at 87.5 held out)
+# its colour, cyan: outside the palette, so no object's colour is ever the sticker's (generator 3 painted it yellow,
+# blue on yellow objects)
 STICKER_PAINT = (30, 205, 215)
 Z_UP_TO_Y_UP = rotation_matrix(-np.pi / 2, [1, 0, 0])
 
