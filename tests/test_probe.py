@@ -20,7 +20,9 @@ from snare_features.producers.synth.probe import (
     STICKER_SHOWN,
     format_probes,
     image_probes,
+    interval,
     probe_store,
+    verdict,
 )
 from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.store import FeatureStore
@@ -110,6 +112,38 @@ def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_c
     # the unseen category's held-out objects are a few families, mostly of one count: reading nothing of its
     # channel gives about their majority rate, reading it would give about the seen categories' 95+
     assert seen["accuracy"] >= 0.95 and unseen["accuracy"] <= unseen["majority"] + 0.1 < seen["accuracy"], table
+
+
+def test_every_row_carries_a_wilson_interval_over_its_independent_units_and_thresholds_say_if_it_settles_them(
+        ) -> None:
+    """One run on 96 held-out objects cannot tell 80 % from 85 %: rows carry scipy's Wilson interval over their
+    independent units (objects; pairs, not their two orders; for a summary over views, the objects of one view), and
+    a threshold's verdict says when the interval holds it."""
+    from scipy.stats import binomtest
+
+    records, ids, views, features = noise_features()
+    side = np.array([records[i]["side"] for i in ids], dtype=float)
+    features[:, :, 0] += 4 * side[:, None]
+    rows = by_name(image_probes(records, features, ids, views))
+    held = sum(r["split"] != "train" for r in records.values())
+    for name in ("image: side", "image: colour", SHOWN, HIDDEN):
+        assert rows[name]["units"] == held, name  # a summary over 3 views is not 3x the objects
+    assert rows[SHOWN]["n"] == len(SIDE_SHOWN_IN) * held
+    assert rows["image pair: taller"]["units"] == rows["image pair: taller"]["n"] // 2  # both orders of a pair
+    assert rows[STICKER_POOLED]["units"] == rows[STICKER_POOLED]["n"] // 2
+    side_row = rows["image: side"]
+    expected = binomtest(round(side_row["accuracy"] * held), held).proportion_ci(0.95, method="wilson")
+    assert side_row["ci"] == pytest.approx([expected.low, expected.high])
+    assert side_row["ci"][0] < side_row["accuracy"] < side_row["ci"][1] or side_row["accuracy"] == 1.0
+    # verdicts against the stand-in's thresholds (colour >= 95, one-sided part >= 80, hidden view <= 65)
+    colour = {"probe": "image: colour", "accuracy": 1.0, "ci": list(interval(1.0, 96))}
+    assert verdict(colour) == "met"  # 96 of 96: the interval's low end is above 95 %
+    assert verdict(colour | {"accuracy": 0.93, "ci": list(interval(0.93, 96))}) == "not met (not settled)"
+    assert verdict(colour | {"accuracy": 0.8, "ci": list(interval(0.8, 96))}) == "not met"
+    assert verdict({"probe": "image: side", "accuracy": 0.81, "ci": list(interval(0.81, 96))}) == "met (not settled)"
+    assert verdict({"probe": f"{HIDDEN} (view 6)", "accuracy": 0.45, "ci": list(interval(0.45, 96))}) == "met"
+    assert verdict({"probe": "image: count, categories in train", "accuracy": 0.5, "ci": None}) == ""
+    assert "met" in format_probes(list(rows.values())) and "95 % CI" in format_probes(list(rows.values()))
 
 
 def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_model(demo: dict) -> None:

@@ -14,6 +14,11 @@ Each probe is an L2 logistic regression fitted on train objects (or train descri
   the views averaged and from the views that show the part (where the sticker shows too exactly when it is beside
   it): what a view-by-view model can read and a pooled one may not;
 - texts (pooled embedding, and the token features MAGiC reads, averaged): what each kind of description says.
+
+Every row carries a 95 % Wilson interval over its independent units (objects; pairs, not their two orders; for a
+summary over views, the objects of one view, since the views of an object are not independent draws), and the rows
+that issue 21 sets a threshold for say whether it is met and whether the interval settles it: on 96 held-out
+objects an accuracy of 85 % is +- 7 points, so one run cannot tell 80 from 85.
 """
 
 from __future__ import annotations
@@ -36,6 +41,36 @@ L2_GRID = (1e-3, 1e-2, 1e-1, 1.0)
 SHOWN, HIDDEN = "image, views that show it: side", "image, views that hide it: side"
 STICKER_POOLED = "image pair: sticker beside the one-sided part"
 STICKER_SHOWN = "image pair, views that show the part: sticker beside it"
+# the stand-in's acceptance thresholds (issue 21), by row name (a summary row's name before " (view ...)")
+TARGETS: dict[str, tuple[str, float]] = {
+    "image: colour": (">=", 0.95), "image pair: taller": (">=", 0.95), "image: part": (">=", 0.85),
+    "image: count": (">=", 0.75), "image: side": (">=", 0.80), SHOWN: (">=", 0.85), HIDDEN: ("<=", 0.65)}
+
+
+def interval(accuracy: float, units: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson interval of an accuracy over `units` independent examples (scipy's binomtest)."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(round(accuracy * units), units).proportion_ci(confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def with_interval(row: dict[str, Any], units: int) -> dict[str, Any]:
+    """The row with its interval (`ci`, over `units`: the independent examples behind its accuracy)."""
+    ok = row["accuracy"] is not None and units > 0
+    return row | {"units": units, "ci": list(interval(row["accuracy"], units)) if ok else None}
+
+
+def verdict(row: dict[str, Any]) -> str:
+    """Against the row's threshold: "met" / "not met", and "(not settled)" where the interval holds the threshold;
+    "" for a row without one."""
+    target = TARGETS.get(row["probe"].split(" (")[0])
+    if target is None or row["accuracy"] is None:
+        return ""
+    sign, threshold = target
+    met = row["accuracy"] >= threshold if sign == ">=" else row["accuracy"] <= threshold
+    low, high = row["ci"] if row.get("ci") else (row["accuracy"], row["accuracy"])
+    return ("met" if met else "not met") + (" (not settled)" if low <= threshold <= high else "")
 
 
 def fit_probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, l2: float = 1e-3) -> np.ndarray:
@@ -81,26 +116,31 @@ def choose_l2(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 3) 
 
 
 def score(name: str, x: np.ndarray, y: np.ndarray, held: np.ndarray,
-          groups: np.ndarray | None = None) -> dict[str, Any]:
+          groups: np.ndarray | None = None, orders: int = 1) -> dict[str, Any]:
     """One probe's row: held-out accuracy, the majority rate (the train split's most common class on the held-out
-    examples) and the count; accuracy None where train or held-out is empty or train has one class. The L2 weight
-    is chosen on train alone (`choose_l2`, folds by `groups`) where groups are given."""
+    examples), the count and the interval (over n / `orders`: pairs are scored in both orders); accuracy None where
+    train or held-out is empty or train has one class. The L2 weight is chosen on train alone (`choose_l2`, folds by
+    `groups`) where groups are given."""
+    units = int(held.sum()) // orders
     if held.all() or not held.any() or len(np.unique(y[~held])) < 2:
-        return {"probe": name, "accuracy": None, "majority": None, "n": int(held.sum())}
+        return with_interval({"probe": name, "accuracy": None, "majority": None, "n": int(held.sum())}, units)
     l2 = choose_l2(x[~held], y[~held], groups[~held]) if groups is not None else L2_GRID[0]
     predicted = fit_probe(x[~held], y[~held], x[held], l2)
     values, counts = np.unique(y[~held], return_counts=True)
-    return {"probe": name, "accuracy": float((predicted == y[held]).mean()),
-            "majority": float((y[held] == values[counts.argmax()]).mean()), "n": int(held.sum())}
+    return with_interval({"probe": name, "accuracy": float((predicted == y[held]).mean()),
+                          "majority": float((y[held] == values[counts.argmax()]).mean()), "n": int(held.sum())}, units)
 
 
 def summary_row(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean accuracy and majority over some per-view rows (their probes are fitted view by view)."""
+    """Mean accuracy and majority over some per-view rows (their probes are fitted view by view); the interval is
+    over one view's units, the same objects seen again from the other views not counted as new ones."""
     done = [r for r in rows if r["accuracy"] is not None]
+    units = max((r["units"] for r in rows), default=0)
     if not done:
-        return {"probe": name, "accuracy": None, "majority": None, "n": sum(r["n"] for r in rows)}
-    return {"probe": name, "accuracy": float(np.mean([r["accuracy"] for r in done])),
-            "majority": float(np.mean([r["majority"] for r in done])), "n": sum(r["n"] for r in done)}
+        return with_interval({"probe": name, "accuracy": None, "majority": None, "n": sum(r["n"] for r in rows)}, units)
+    return with_interval({"probe": name, "accuracy": float(np.mean([r["accuracy"] for r in done])),
+                          "majority": float(np.mean([r["majority"] for r in done])), "n": sum(r["n"] for r in done)},
+                         units)
 
 
 def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
@@ -122,12 +162,13 @@ def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],
                  and attribute in differing(attrs[a], attrs[b])]
         pairs += [(b, a) for a, b in pairs]  # both orders: no side is the bigger one by position
         if not pairs:
-            rows.append({"probe": f"image pair: {PAIR_WORDS[attribute]}", "accuracy": None, "majority": None, "n": 0})
+            rows.append(with_interval({"probe": f"image pair: {PAIR_WORDS[attribute]}", "accuracy": None,
+                                       "majority": None, "n": 0}, 0))
             continue
         x = np.stack([pooled[row[a]] - pooled[row[b]] for a, b in pairs])
         y = np.array([getattr(attrs[a], attribute) > getattr(attrs[b], attribute) for a, b in pairs])
         rows.append(score(f"image pair: {PAIR_WORDS[attribute]}", x, y, np.array([held[row[a]] for a, _ in pairs]),
-                          np.array([objects[a]["family"] for a, _ in pairs])))
+                          np.array([objects[a]["family"] for a, _ in pairs]), orders=2))
     side = np.array([str(objects[i]["side"]) for i in ids])
     per_view = [score(f"image view {k}: side", images[:, k], side, held, family) for k in range(len(views))]
     for name, chosen in ((SHOWN, SIDE_SHOWN_IN), (HIDDEN, SIDE_HIDDEN_IN)):  # named by view position, like the rows
@@ -153,8 +194,8 @@ def sticker_probes(objects: dict[str, dict], attrs: dict[str, Attrs], images: np
     h, g = held[first], family[first]
     positions = [k for k, v in enumerate(views) if v in SIDE_SHOWN_IN]
     diff = images[first] - images[second]
-    per_view = [score(f"image pair view {k}: sticker beside it", diff[:, k], beside, h, g) for k in positions]
-    return [score(STICKER_POOLED, diff.mean(1), beside, h, g),
+    per_view = [score(f"image pair view {k}: sticker beside it", diff[:, k], beside, h, g, orders=2) for k in positions]
+    return [score(STICKER_POOLED, diff.mean(1), beside, h, g, orders=2),
             summary_row(f"{STICKER_SHOWN} (view {', '.join(map(str, positions))})", per_view)]
 
 
@@ -239,11 +280,15 @@ def probe_store(benchmark: Path, store: str, encoder: str | None = None, texts: 
 
 
 def format_probes(rows: list[dict[str, Any]]) -> str:
-    """The table: held-out accuracy, the majority-class rate beside it, and the number of held-out examples."""
+    """The table: held-out accuracy, its 95 % interval, the majority-class rate beside it, the number of held-out
+    examples, and the threshold and verdict where the stand-in has one."""
     width = max(28, *(len(r["probe"]) for r in rows))
-    lines = [f"{'probe':<{width}} {'held-out acc':>12} {'majority':>9} {'n':>6}"]
+    lines = [f"{'probe':<{width}} {'held-out acc':>12} {'95 % CI':>11} {'majority':>9} {'n':>6}  target  verdict"]
     for r in rows:
         acc = "-" if r["accuracy"] is None else f"{100 * r['accuracy']:.1f}"
+        ci = "-" if not r.get("ci") else f"{100 * r['ci'][0]:.0f}-{100 * r['ci'][1]:.0f}"
         maj = "-" if r["majority"] is None else f"{100 * r['majority']:.1f}"
-        lines.append(f"{r['probe']:<{width}} {acc:>12} {maj:>9} {r['n']:>6}")
+        target = TARGETS.get(r["probe"].split(" (")[0])
+        goal = f"{target[0]} {100 * target[1]:.0f}" if target else ""
+        lines.append(f"{r['probe']:<{width}} {acc:>12} {ci:>11} {maj:>9} {r['n']:>6}  {goal:<6}  {verdict(r)}".rstrip())
     return "\n".join(lines)
