@@ -13,7 +13,14 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -r requirements.lock
+# uv installs the pinned set in parallel: 29 s here against about 150 s for pip (2026-12-23); pip stays the fallback
+# where uv cannot be had or cannot install (the lock is the same either way)
+if .venv/bin/python -m pip install -q uv && .venv/bin/uv pip install -q --python .venv/bin/python -r requirements.lock
+then :
+else
+  echo "uv unavailable or failed: installing with pip"
+  .venv/bin/python -m pip install -q -r requirements.lock
+fi
 .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
 # For tests/test_export_npy.py only: the reader of `export --format npy` output, checked with the real thing. It
 # declares pandas<3 but reads parquet_npy folders with the pinned pandas 3 (tested), so it comes without its deps.
