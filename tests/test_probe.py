@@ -162,3 +162,19 @@ def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_
     weights = torch.load(demo["encoder_weights"], weights_only=True)
     model = load_encoder(EncoderSpec(model=record["model"], pretrained="none", device="cpu")).model
     assert set(weights) == set(model.state_dict())  # no head's parameters among them
+
+
+def test_the_warm_up_regresses_every_objects_count_from_every_view_and_records_it(demo: dict) -> None:
+    """Besides the count's classes, the warm-up regresses the count with one linear unit (one direction for every
+    category, so a probe can read an unseen category's count): its targets are the object's count from every view,
+    none for an object without ground truth, and the encoder's record names the head."""
+    from snare_features.producers.warmup import COUNT_VALUE, IGNORE, head_targets
+
+    truth = {"a": {"category": "mug", "colour": "red", "part": True, "side": False, "count": 3, "sticker": 1},
+             "b": {"category": "bed", "colour": "blue", "part": False, "side": True, "count": 1, "sticker": -1}}
+    objects = [(Path("shots"), "a"), (Path("shots"), "b"), (Path("shots"), "unknown")]
+    targets, sizes = head_targets(objects, truth, tuple(range(6, 14)))
+    assert sizes[COUNT_VALUE] == 1
+    assert targets[COUNT_VALUE].tolist() == [[3] * 8, [1] * 8, [IGNORE] * 8]
+    assert any(COUNT_VALUE in o for o in demo["encoder_training"]["objectives"])
+    assert demo["encoder_training"]["count_scalar"] is True

@@ -36,10 +36,11 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.shapes import SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v4: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
-          "ground-truth heads x10 with the sticker's visibility")
+RECIPE = ("stand-in v5: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
+          "ground-truth heads x10 with the sticker's visibility and the count regressed by one unit")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
+COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
 VIEW_MATCHED_KINDS = ("side", "sticker")  # descriptions paired with a view of the one-sided part
 IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
 KINDS_FILE = "kinds.json"  # beside a synthetic benchmark's folds: each entry's kind, split by split
@@ -65,6 +66,11 @@ class WarmupConfig:
     aux_weight: float = 10.0
     # a one-sided-part or sticker description gets a view that shows the one-sided part (needs kinds.json)
     show_described: bool = True
+    # also regress the exact count (standardised) with one linear unit, so that the count is one direction of the
+    # embedding for every category, not a class per category: what a probe needs to read an unseen category's count.
+    # Measured (2,200 steps, probe held out): the unseen category's count 63.5 against 47.6 without it on the
+    # 800-object benchmark (63 objects), 57.1 against 52.4 / 38.1 on the default one (21); docs/demo.md
+    count_scalar: bool = True
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -76,8 +82,9 @@ def objectives(cfg: WarmupConfig) -> list[str]:
         out.append(f"one-sided-part and sticker descriptions paired with a view that shows the one-sided part (views "
                    f"{list(SIDE_SHOWN_IN)})")
     if cfg.truth and cfg.aux_weight:
+        heads = [*HEADS, *([COUNT_VALUE] if cfg.count_scalar else [])]
         out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
-                   f"({', '.join(HEADS)}), dropped before the weights are saved")
+                   f"({', '.join(heads)}), dropped before the weights are saved")
     return out
 
 
@@ -85,7 +92,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
     """How the stand-in encoder was trained: what the demo writes beside its checkpoint and reports."""
     return {"stand_in": True, "note": "a small open_clip model trained from random init here; not CLIP",
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
-            "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
+            "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment, "count_scalar": cfg.count_scalar,
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -140,7 +147,7 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
     records = [truth.get(o) for _, o in objects]
     known = [r for r in records if r is not None]
     classes = {h: sorted({r[h] for r in known}, key=str) for h in ("category", "colour", "count")}
-    targets = {h: torch.full((len(objects), len(views)), IGNORE, dtype=torch.long) for h in HEADS}
+    targets = {h: torch.full((len(objects), len(views)), IGNORE, dtype=torch.long) for h in (*HEADS, COUNT_VALUE)}
     shows = torch.tensor([v in SIDE_SHOWN_IN for v in views])
     for i, rec in enumerate(records):
         if rec is None:
@@ -148,11 +155,13 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
         for h, values in classes.items():
             targets[h][i] = values.index(rec[h])
         targets["part"][i] = int(rec["part"])
+        targets[COUNT_VALUE][i] = rec["count"]
         targets["side_visible"][i] = torch.where(shows, 1, IGNORE) if rec["side"] else 0
         facing, opposite = sticker_visible_in(rec["sticker"])
         targets["sticker_visible"][i] = torch.tensor([1 if v in facing else 0 if v in opposite else IGNORE
                                                       for v in views])
-    sizes = {h: len(v) for h, v in classes.items()} | {"part": 2, "side_visible": 2, "sticker_visible": 2}
+    sizes = {h: len(v) for h, v in classes.items()} | {"part": 2, "side_visible": 2, "sticker_visible": 2,
+                                                        COUNT_VALUE: 1}
     return targets, sizes
 
 
@@ -191,6 +200,11 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     truth, heads = {}, torch.nn.ModuleDict()
     if use_heads:
         truth, sizes = head_targets(objects, load_truth(cfg.truth), cfg.views)
+        if not cfg.count_scalar:
+            del truth[COUNT_VALUE], sizes[COUNT_VALUE]
+        known = truth.get(COUNT_VALUE, torch.tensor([]))
+        known = known[known != IGNORE].float()
+        count_mean, count_std = (known.mean(), known.std() + 1e-6) if known.numel() > 1 else (0.0, 1.0)
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()})
     loss_fn = open_clip.ClipLoss()
@@ -223,6 +237,9 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         if use_heads:
             aux = [torch.nn.functional.cross_entropy(heads[h](raw), truth[h][rows, views], ignore_index=IGNORE)
                    for h in HEADS if (truth[h][rows, views] != IGNORE).any()]
+            if COUNT_VALUE in truth and (known_now := truth[COUNT_VALUE][rows, views] != IGNORE).any():
+                value = (truth[COUNT_VALUE][rows, views][known_now].float() - count_mean) / count_std
+                aux.append(torch.nn.functional.mse_loss(heads[COUNT_VALUE](raw[known_now]).squeeze(-1), value))
             loss = loss + cfg.aux_weight * torch.stack(aux).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
