@@ -164,10 +164,10 @@ def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_
     assert set(weights) == set(model.state_dict())  # no head's parameters among them
 
 
-def test_the_warm_up_regresses_every_objects_count_from_every_view_and_records_it(demo: dict) -> None:
-    """Besides the count's classes, the warm-up regresses the count with one linear unit (one direction for every
+def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records_whether_it_did(demo: dict) -> None:
+    """Besides the count's classes, the warm-up can regress the count with one linear unit (one direction for every
     category, so a probe can read an unseen category's count): its targets are the object's count from every view,
-    none for an object without ground truth, and the encoder's record names the head."""
+    none for an object without ground truth; the encoder's record says whether it was used."""
     from snare_features.producers.warmup import COUNT_VALUE, IGNORE, head_targets
 
     truth = {"a": {"category": "mug", "colour": "red", "part": True, "side": False, "count": 3, "sticker": 1},
@@ -176,5 +176,9 @@ def test_the_warm_up_regresses_every_objects_count_from_every_view_and_records_i
     targets, sizes = head_targets(objects, truth, tuple(range(6, 14)))
     assert sizes[COUNT_VALUE] == 1
     assert targets[COUNT_VALUE].tolist() == [[3] * 8, [1] * 8, [IGNORE] * 8]
-    assert any(COUNT_VALUE in o for o in demo["encoder_training"]["objectives"])
-    assert demo["encoder_training"]["count_scalar"] is True
+    from snare_features.producers.warmup import WarmupConfig, objectives
+
+    assert demo["encoder_training"]["count_scalar"] is False  # the demo's default (docs/demo.md: the measured trade)
+    assert not any(COUNT_VALUE in o for o in demo["encoder_training"]["objectives"])
+    regressed = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_scalar=True)
+    assert any(COUNT_VALUE in o for o in objectives(regressed))

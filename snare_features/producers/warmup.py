@@ -36,8 +36,8 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.shapes import SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v5: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
-          "ground-truth heads x10 with the sticker's visibility and the count regressed by one unit")
+RECIPE = ("stand-in v4: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
+          "ground-truth heads x10 with the sticker's visibility")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
@@ -68,9 +68,9 @@ class WarmupConfig:
     show_described: bool = True
     # also regress the exact count (standardised) with one linear unit, so that the count is one direction of the
     # embedding for every category, not a class per category: what a probe needs to read an unseen category's count.
-    # Measured (2,200 steps, probe held out): the unseen category's count 63.5 against 47.6 without it on the
-    # 800-object benchmark (63 objects), 57.1 against 52.4 / 38.1 on the default one (21); docs/demo.md
-    count_scalar: bool = True
+    # Off by default: in three paired runs (2,200 steps, probe held out, docs/demo.md) it lifted the unseen
+    # category's count by 5-16 points but cost the one-sided part 1-4 points, and the thresholds met fell by one
+    count_scalar: bool = False
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
