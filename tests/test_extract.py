@@ -224,6 +224,8 @@ def test_fifo_named_like_a_view_is_a_bad_view_not_a_hang(tmp_path, layout):
     skipped = snare_feat(*args, "--skip-bad", timeout=120)
     assert skipped.returncode == 0, skipped.stderr
     assert set(FeatureStore(store).group().bad()) == {IDS[2]}
+    if layout != "screenshots":
+        return  # the annotations are read the same whatever the views' layout: one process start checks it
     annotations_fifo = tmp_path / "fifo.json"
     os.mkfifo(annotations_fifo)
     one_line_error(snare_feat(*args[:3], "--annotations", annotations_fifo, *args[5:], timeout=120),
