@@ -178,7 +178,7 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     assert targets[COUNT_VALUE].tolist() == [[3] * 8, [1] * 8, [IGNORE] * 8]
     from snare_features.producers.warmup import WarmupConfig, objectives
 
-    assert demo["encoder_training"]["count_scalar"] is False  # the demo's default (docs/demo.md: the measured trade)
-    assert not any(COUNT_VALUE in o for o in demo["encoder_training"]["objectives"])
-    regressed = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_scalar=True)
-    assert any(COUNT_VALUE in o for o in objectives(regressed))
+    assert demo["encoder_training"]["count_scalar"] is True  # the demo's default (docs/demo.md: measured)
+    assert any(f"{COUNT_VALUE} x0.3" in o for o in demo["encoder_training"]["objectives"])
+    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_scalar=False)
+    assert not any(COUNT_VALUE in o for o in objectives(plain))

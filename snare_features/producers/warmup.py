@@ -36,8 +36,8 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.shapes import SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v4: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
-          "ground-truth heads x10 with the sticker's visibility")
+RECIPE = ("stand-in v5: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
+          "ground-truth heads x10 with the sticker's visibility and the count regressed by one unit (x0.3)")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
@@ -68,9 +68,11 @@ class WarmupConfig:
     show_described: bool = True
     # also regress the exact count (standardised) with one linear unit, so that the count is one direction of the
     # embedding for every category, not a class per category: what a probe needs to read an unseen category's count.
-    # Off by default: in three paired runs (2,200 steps, probe held out, docs/demo.md) it lifted the unseen
-    # category's count by 5-16 points but cost the one-sided part 1-4 points, and the thresholds met fell by one
-    count_scalar: bool = False
+    # At weight 1 (within the heads' mean) it lifted the unseen category's count by 5-16 points in three paired runs
+    # but cost the one-sided part 1-4; at 0.3, on the 800-object benchmark (245 held-out objects): unseen count
+    # 61.9 against 47.6, the one-sided part 82.0 against 81.2, taller 95.1 against 94.1 (docs/demo.md)
+    count_scalar: bool = True
+    count_scalar_weight: float = 0.3
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -82,7 +84,7 @@ def objectives(cfg: WarmupConfig) -> list[str]:
         out.append(f"one-sided-part and sticker descriptions paired with a view that shows the one-sided part (views "
                    f"{list(SIDE_SHOWN_IN)})")
     if cfg.truth and cfg.aux_weight:
-        heads = [*HEADS, *([COUNT_VALUE] if cfg.count_scalar else [])]
+        heads = [*HEADS, *([f"{COUNT_VALUE} x{cfg.count_scalar_weight}"] if cfg.count_scalar else [])]
         out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
                    f"({', '.join(heads)}), dropped before the weights are saved")
     return out
@@ -93,6 +95,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
     return {"stand_in": True, "note": "a small open_clip model trained from random init here; not CLIP",
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment, "count_scalar": cfg.count_scalar,
+            "count_scalar_weight": cfg.count_scalar_weight,
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -239,7 +242,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                    for h in HEADS if (truth[h][rows, views] != IGNORE).any()]
             if COUNT_VALUE in truth and (known_now := truth[COUNT_VALUE][rows, views] != IGNORE).any():
                 value = (truth[COUNT_VALUE][rows, views][known_now].float() - count_mean) / count_std
-                aux.append(torch.nn.functional.mse_loss(heads[COUNT_VALUE](raw[known_now]).squeeze(-1), value))
+                aux.append(cfg.count_scalar_weight
+                           * torch.nn.functional.mse_loss(heads[COUNT_VALUE](raw[known_now]).squeeze(-1), value))
             loss = loss + cfg.aux_weight * torch.stack(aux).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
