@@ -168,7 +168,7 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     """Besides the count's classes, the warm-up can regress the count with one linear unit (one direction for every
     category, so a probe can read an unseen category's count): its targets are the object's count from every view,
     none for an object without ground truth; the encoder's record says whether it was used."""
-    from snare_features.producers.warmup import COUNT_VALUE, IGNORE, head_targets
+    from snare_features.producers.warmup import COUNT_VALUE, IGNORE, WarmupConfig, head_targets, objectives
 
     truth = {"a": {"category": "mug", "colour": "red", "part": True, "side": False, "count": 3, "sticker": 1},
              "b": {"category": "bed", "colour": "blue", "part": False, "side": True, "count": 1, "sticker": -1}}
@@ -176,9 +176,7 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     targets, sizes = head_targets(objects, truth, tuple(range(6, 14)))
     assert sizes[COUNT_VALUE] == 1
     assert targets[COUNT_VALUE].tolist() == [[3] * 8, [1] * 8, [IGNORE] * 8]
-    from snare_features.producers.warmup import WarmupConfig, objectives
-
     assert demo["encoder_training"]["count_scalar"] is True  # the demo's default (docs/demo.md: measured)
     assert any(f"{COUNT_VALUE} x0.3" in o for o in demo["encoder_training"]["objectives"])
-    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_scalar=False)
+    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_weight=0)
     assert not any(COUNT_VALUE in o for o in objectives(plain))

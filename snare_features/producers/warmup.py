@@ -71,8 +71,7 @@ class WarmupConfig:
     # At weight 1 (within the heads' mean) it lifted the unseen category's count by 5-16 points in three paired runs
     # but cost the one-sided part 1-4; at 0.3, on the 800-object benchmark (245 held-out objects): unseen count
     # 61.9 against 47.6, the one-sided part 82.0 against 81.2, taller 95.1 against 94.1 (docs/demo.md)
-    count_scalar: bool = True
-    count_scalar_weight: float = 0.3
+    count_weight: float = 0.3  # 0: no such head
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -84,7 +83,7 @@ def objectives(cfg: WarmupConfig) -> list[str]:
         out.append(f"one-sided-part and sticker descriptions paired with a view that shows the one-sided part (views "
                    f"{list(SIDE_SHOWN_IN)})")
     if cfg.truth and cfg.aux_weight:
-        heads = [*HEADS, *([f"{COUNT_VALUE} x{cfg.count_scalar_weight}"] if cfg.count_scalar else [])]
+        heads = [*HEADS, *([f"{COUNT_VALUE} x{cfg.count_weight}"] if cfg.count_weight else [])]
         out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
                    f"({', '.join(heads)}), dropped before the weights are saved")
     return out
@@ -94,8 +93,8 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
     """How the stand-in encoder was trained: what the demo writes beside its checkpoint and reports."""
     return {"stand_in": True, "note": "a small open_clip model trained from random init here; not CLIP",
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
-            "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment, "count_scalar": cfg.count_scalar,
-            "count_scalar_weight": cfg.count_scalar_weight,
+            "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
+            "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -203,11 +202,10 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     truth, heads = {}, torch.nn.ModuleDict()
     if use_heads:
         truth, sizes = head_targets(objects, load_truth(cfg.truth), cfg.views)
-        if not cfg.count_scalar:
+        counts = truth[COUNT_VALUE][truth[COUNT_VALUE] != IGNORE].float()
+        count_mean, count_std = (counts.mean(), counts.std() + 1e-6) if counts.numel() > 1 else (0.0, 1.0)
+        if not cfg.count_weight:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
-        known = truth.get(COUNT_VALUE, torch.tensor([]))
-        known = known[known != IGNORE].float()
-        count_mean, count_std = (known.mean(), known.std() + 1e-6) if known.numel() > 1 else (0.0, 1.0)
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()})
     loss_fn = open_clip.ClipLoss()
@@ -242,7 +240,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                    for h in HEADS if (truth[h][rows, views] != IGNORE).any()]
             if COUNT_VALUE in truth and (known_now := truth[COUNT_VALUE][rows, views] != IGNORE).any():
                 value = (truth[COUNT_VALUE][rows, views][known_now].float() - count_mean) / count_std
-                aux.append(cfg.count_scalar_weight
+                aux.append(cfg.count_weight
                            * torch.nn.functional.mse_loss(heads[COUNT_VALUE](raw[known_now]).squeeze(-1), value))
             loss = loss + cfg.aux_weight * torch.stack(aux).mean()
         optimizer.zero_grad(set_to_none=True)

@@ -61,10 +61,15 @@ def with_interval(row: dict[str, Any], units: int) -> dict[str, Any]:
     return row | {"units": units, "ci": list(interval(row["accuracy"], units)) if ok else None}
 
 
+def target_of(row: dict[str, Any]) -> tuple[str, float] | None:
+    """The row's threshold, if the stand-in has one (a summary row is named by what comes before " (view ...)")."""
+    return TARGETS.get(row["probe"].split(" (")[0])
+
+
 def verdict(row: dict[str, Any]) -> str:
     """Against the row's threshold: "met" / "not met", and "(not settled)" where the interval holds the threshold;
     "" for a row without one."""
-    target = TARGETS.get(row["probe"].split(" (")[0])
+    target = target_of(row)
     if target is None or row["accuracy"] is None:
         return ""
     sign, threshold = target
@@ -288,7 +293,7 @@ def format_probes(rows: list[dict[str, Any]]) -> str:
         acc = "-" if r["accuracy"] is None else f"{100 * r['accuracy']:.1f}"
         ci = "-" if not r.get("ci") else f"{100 * r['ci'][0]:.0f}-{100 * r['ci'][1]:.0f}"
         maj = "-" if r["majority"] is None else f"{100 * r['majority']:.1f}"
-        target = TARGETS.get(r["probe"].split(" (")[0])
+        target = target_of(r)
         goal = f"{target[0]} {100 * target[1]:.0f}" if target else ""
         lines.append(f"{r['probe']:<{width}} {acc:>12} {ci:>11} {maj:>9} {r['n']:>6}  {goal:<6}  {verdict(r)}".rstrip())
     return "\n".join(lines)
