@@ -180,3 +180,31 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     assert any(f"{COUNT_VALUE} x0.3" in o for o in demo["encoder_training"]["objectives"])
     plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_weight=0)
     assert not any(COUNT_VALUE in o for o in objectives(plain))
+
+
+def test_the_warm_up_teaches_the_count_only_from_the_views_that_show_it(demo: dict) -> None:
+    """From behind a bed its headboard hides the pillows: the count's heads get no target from the views that do not
+    show the count (COUNT_SHOWN_IN), and a count description is paired with a view that shows it; the record says
+    so."""
+    from snare_features.producers.synth.shapes import COUNT_SHOWN_IN
+    from snare_features.producers.warmup import COUNT_VALUE, IGNORE, WarmupConfig, count_view_choices, head_targets
+
+    truth = {"a": {"category": "mug", "colour": "red", "part": True, "side": False, "count": 3, "sticker": 1},
+             "b": {"category": "bed", "colour": "blue", "part": False, "side": True, "count": 1, "sticker": -1}}
+    views = tuple(range(6, 14))
+    objects = [(Path("shots"), "a"), (Path("shots"), "b")]
+    targets, _ = head_targets(objects, truth, views, count_where_visible=True)
+    bed = [v in COUNT_SHOWN_IN["bed"] for v in views]
+    assert 0 < sum(bed) < len(views)
+    assert targets[COUNT_VALUE][1].tolist() == [1 if shown else IGNORE for shown in bed]
+    assert (targets["count"][1] != IGNORE).tolist() == bed
+    assert (targets[COUNT_VALUE][0] == 3).all()  # a mug's bands show from every view
+    everywhere, _ = head_targets(objects, truth, views)
+    assert (everywhere[COUNT_VALUE][1] == 1).all()
+    cfg = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
+    choices = count_view_choices(["count", "colour", "count-compare", "count"],
+                                 [(Path("s"), "b"), (Path("s"), "b"), (Path("s"), "a"), (Path("s"), "unknown")],
+                                 truth, cfg)
+    assert choices == {0: [k for k, shown in enumerate(bed) if shown], 2: list(range(8))}
+    assert demo["encoder_training"]["count_where_visible"] is True
+    assert any("views that show it" in o for o in demo["encoder_training"]["objectives"])

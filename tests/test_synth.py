@@ -19,6 +19,7 @@ from snare_features.producers.synth.folds import make_benchmark
 from snare_features.producers.synth.language import COLOUR_WORDS
 from snare_features.producers.synth.shapes import (
     CATEGORIES,
+    COUNT_SHOWN_IN,
     PALETTE,
     SIDE,
     SIDE_SHOWN_IN,
@@ -260,6 +261,25 @@ def test_one_sided_part_is_seen_from_some_ring_views_and_hidden_from_others(cate
     counts = ((r > 100) & (b > 100) & (g < 80)).sum(axis=(1, 2))
     assert counts[2] >= 5, counts  # azimuth 90 faces the +X side
     assert counts[6] == 0, counts  # azimuth 270: the body is in front of it
+
+
+@pytest.mark.parametrize("category", sorted(CATEGORIES))
+def test_the_count_shows_from_the_views_the_table_names_and_from_three_at_least(category: str) -> None:
+    """A description's count ("the bed with three pillows") must be there to see: every two successive counts of a
+    category differ by at least 20 px at the demo's 96 px, with and without the part, in each view COUNT_SHOWN_IN
+    names (the warm-up teaches the count from those), and those are 3 of the 8 ring views at least (generator 4's
+    bed and sofa showed it in none: their pillows and cushions touched)."""
+    cat = CATEGORIES[category]
+    differing_px = []
+    for part in (False, True):
+        renders = [np.stack(render_views(build_mesh(Attrs(category, float(np.mean(cat.height)),
+                                                          float(np.mean(cat.width)), n, part, False, "grey")),
+                                         96)[6:]).astype(int) for n in cat.counts]
+        differing_px += [(np.abs(a - b).max(-1) > 30).sum(axis=(1, 2))
+                         for a, b in zip(renders, renders[1:], strict=False)]
+    shown = np.min(differing_px, axis=0) >= 20
+    assert len(COUNT_SHOWN_IN[category]) >= 3
+    assert all(shown[v - 6] for v in COUNT_SHOWN_IN[category]), np.min(differing_px, axis=0)
 
 
 @pytest.mark.parametrize("category", sorted(CATEGORIES))

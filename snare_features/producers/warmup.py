@@ -9,7 +9,9 @@ distractor seen from the same view, the warm-up can use the synthetic benchmark'
 - a description of the one-sided part is paired with a view that shows the part (``SIDE_SHOWN_IN``), not a random
   view, so the contrastive pair holds what the words say;
 - per-view auxiliary heads on the image embedding (category, colour, part present, exact count, the one-sided
-  part visible in this view, and the sticker visible in this view) teach the image tower what is visible; a
+  part visible in this view, and the sticker visible in this view) teach the image tower what is visible (the
+  count only from the views that show it, ``COUNT_SHOWN_IN``: from the others it can only be guessed from the
+  family, which held-out families do not share; a count description gets such a view too); a
   description of the sticker's side against the one-sided part is paired with a view of the one-sided part, which
   shows the sticker too exactly when they are on one side. The heads exist during the warm-up only: the
   saved state_dict is the open_clip model's alone, so ``--pretrained PATH`` loads it like any checkpoint (and real
@@ -33,15 +35,17 @@ from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
-from snare_features.producers.synth.shapes import SIDE_SHOWN_IN, sticker_visible_in
+from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v5: contrastive, same-view hard negatives, view-matched one-sided and sticker descriptions, "
-          "ground-truth heads x10 with the sticker's visibility and the count regressed by one unit (x0.3)")
+RECIPE = ("stand-in v6: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
+          "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
+          "(x0.3), the count taught from the views that show it")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
 VIEW_MATCHED_KINDS = ("side", "sticker")  # descriptions paired with a view of the one-sided part
+COUNT_KINDS = ("count", "count-compare")  # with count_where_visible: paired with a view that shows the count
 IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
 KINDS_FILE = "kinds.json"  # beside a synthetic benchmark's folds: each entry's kind, split by split
 
@@ -72,6 +76,11 @@ class WarmupConfig:
     # but cost the one-sided part 1-4; at 0.3, on the 800-object benchmark (245 held-out objects): unseen count
     # 61.9 against 47.6, the one-sided part 82.0 against 81.2, taller 95.1 against 94.1 (docs/demo.md)
     count_weight: float = 0.3  # 0: no such head
+    # the count's heads learn only from the views that show the count (``COUNT_SHOWN_IN``), and a description of a
+    # count is paired with such a view: from the others a count can only be guessed from the family. On the
+    # 800-object benchmark (generator 5, 245 held-out objects) the exact count read 78.4 against 70.2 without it,
+    # the unseen category's 74.6 against 52.4, the part 96.7 against 91.0 (docs/demo.md)
+    count_where_visible: bool = True
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -86,6 +95,9 @@ def objectives(cfg: WarmupConfig) -> list[str]:
         heads = [*HEADS, *([f"{COUNT_VALUE} x{cfg.count_weight}"] if cfg.count_weight else [])]
         out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
                    f"({', '.join(heads)}), dropped before the weights are saved")
+    if cfg.truth and cfg.count_where_visible:
+        out.append("the count taught from the views that show it: its heads' targets there only, and count "
+                   "descriptions paired with such a view")
     return out
 
 
@@ -95,6 +107,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
+            "count_where_visible": cfg.count_where_visible,
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -140,8 +153,8 @@ def load_truth(files: tuple[Path, ...]) -> dict[str, dict[str, Any]]:
     return truth
 
 
-def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]],
-                 views: tuple[int, ...]) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
+def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]], views: tuple[int, ...],
+                 count_where_visible: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
     """Per object and view, the class of every head (IGNORE where there is no ground truth), and class counts.
     The one-sided part's visibility is 1 where the view shows it, 0 where the object has none, and unknown (IGNORE)
     where the object has it but the view does not face it: that view is not taught to hide it, only measured. The
@@ -158,6 +171,10 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
             targets[h][i] = values.index(rec[h])
         targets["part"][i] = int(rec["part"])
         targets[COUNT_VALUE][i] = rec["count"]
+        if count_where_visible:
+            hidden = torch.tensor([v not in COUNT_SHOWN_IN.get(rec["category"], views) for v in views])
+            targets["count"][i, hidden] = IGNORE
+            targets[COUNT_VALUE][i, hidden] = IGNORE
         targets["side_visible"][i] = torch.where(shows, 1, IGNORE) if rec["side"] else 0
         facing, opposite = sticker_visible_in(rec["sticker"])
         targets["sticker_visible"][i] = torch.tensor([1 if v in facing else 0 if v in opposite else IGNORE
@@ -165,6 +182,20 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
     sizes = {h: len(v) for h, v in classes.items()} | {"part": 2, "side_visible": 2, "sticker_visible": 2,
                                                         COUNT_VALUE: 1}
     return targets, sizes
+
+
+def count_view_choices(kinds: list[str | None], targets: list[tuple[Path, str]], records: dict[str, dict[str, Any]],
+                       cfg: WarmupConfig) -> dict[int, list[int]]:
+    """Description index -> the view positions that show its target's count, for the count descriptions whose
+    target has ground truth (``show_described`` on); the others keep a random view."""
+    if not cfg.show_described:
+        return {}
+    out = {}
+    for i, (kind, (_, target)) in enumerate(zip(kinds, targets, strict=True)):
+        if kind in COUNT_KINDS and target in records:
+            shown = COUNT_SHOWN_IN.get(records[target]["category"], cfg.views)
+            out[i] = [k for k, v in enumerate(cfg.views) if v in shown] or list(range(len(cfg.views)))
+    return out
 
 
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
@@ -198,10 +229,12 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     showing = [k for k, v in enumerate(cfg.views) if v in SIDE_SHOWN_IN]
     view_matched = np.array([k in VIEW_MATCHED_KINDS for k in kinds]) if cfg.show_described and showing \
         else np.zeros(len(texts), bool)
+    records = load_truth(cfg.truth) if cfg.truth else {}
+    count_views = count_view_choices(kinds, targets, records, cfg) if cfg.count_where_visible else {}
     use_heads = bool(cfg.truth) and cfg.aux_weight > 0
     truth, heads = {}, torch.nn.ModuleDict()
     if use_heads:
-        truth, sizes = head_targets(objects, load_truth(cfg.truth), cfg.views)
+        truth, sizes = head_targets(objects, records, cfg.views, cfg.count_where_visible)
         counts = truth[COUNT_VALUE][truth[COUNT_VALUE] != IGNORE].float()
         count_mean, count_std = (counts.mean(), counts.std() + 1e-6) if counts.numel() > 1 else (0.0, 1.0)
         if not cfg.count_weight:
@@ -221,6 +254,9 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         view_np = rng.integers(0, len(cfg.views), size=len(pick_np))
         matched = view_matched[pick_np]
         view_np[matched] = rng.choice(showing, size=int(matched.sum())) if matched.any() else view_np[matched]
+        for j, text in enumerate(pick_np):  # a count's description with a view that shows the count
+            if text in count_views:
+                view_np[j] = rng.choice(count_views[text])
         pick, view = torch.from_numpy(pick_np), torch.from_numpy(view_np)
         rows = torch.cat([target_rows[pick], distractor_rows[pick]])
         views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said

@@ -47,8 +47,9 @@ class SynthObject:
 # differing only in the one-sided part, and only such pairs are described by it; more count comparisons. 3: every
 # object has a sticker on its +X or -X face, every family a pair differing only in its side, families of 7. 4: the
 # sticker is cyan, a colour outside the palette; each split deals out its families' colours, size attributes, and
-# counts per category, evenly)
-GENERATOR_VERSION = 4
+# counts per category, evenly. 5: the count shows from several views in every category: the bed's pillows and the
+# sofa's cushions have gaps between them, and the bookshelf's shelves stand out of its back panel)
+GENERATOR_VERSION = 5
 
 
 def object_id(attrs: Attrs) -> str:

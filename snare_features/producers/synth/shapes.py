@@ -39,6 +39,14 @@ SIDE = "side"  # name of the one-sided part, so tests and analysis can find it
 # and 13 see a sliver of it (0-43 px) and views 6 and 10 its profile (0-105 px), so they are neither.
 SIDE_SHOWN_IN = (7, 8, 9)
 SIDE_HIDDEN_IN = (12,)
+# the ring views from which a category's count shows: each two of its counts differ by 20 px or more at 96 px
+# (proportions the category's mean, with and without the part; tests/test_synth.py renders them). A dresser's
+# drawers, a bed's pillows behind its headboard, a sofa's cushions behind its back are not there to count from behind
+COUNT_SHOWN_IN: dict[str, tuple[int, ...]] = {
+    "bed": (6, 7, 13), "bench": (6, 7, 9, 10, 11, 13), "bookshelf": (6, 7, 8, 12, 13), "bottle": (6, 7, 8, 13),
+    "chair": (6, 7, 9, 10, 11, 13), "dresser": (6, 7, 13), "lamp": tuple(range(6, 14)), "mug": tuple(range(6, 14)),
+    "sofa": (6, 7, 13), "table": tuple(range(6, 14)), "trash_can": tuple(range(6, 14)),
+    "vase": (6, 7, 9, 10, 11, 13)}
 STICKER = "sticker"  # name of the sticker part: a flat square on the +X face (sticker=1) or the -X face (-1)
 STICKER_SIZE = 0.16  # its side, of the object's longest extent (renders scale that to 1): about 12 px at 96 px
 # its colour, cyan: outside the palette, so no object's colour is ever the sticker's (generator 3 painted it yellow,
@@ -221,7 +229,8 @@ def bookshelf(a: Attrs) -> list[Part]:
     parts = [Part("panel", box((0.03, d, h), (x, 0, h / 2))) for x in (-w / 2, w / 2)]
     parts += [Part("board", box((w, d, 0.03), (0, 0, z))) for z in (0.015, h - 0.015)]
     parts.append(Part("back", box((w, 0.02, h), (0, d / 2 - 0.01, h / 2))))
-    parts += [Part("shelf", box((w, d, 0.025), (0, 0, z)), True) for z in spread(a.count, 0, h)]
+    # the shelves run through the back panel and stand out of it, so the back views count them too (generator 5)
+    parts += [Part("shelf", box((w, d + 0.06, 0.025), (0, 0.03, z)), True) for z in spread(a.count, 0, h)]
     if a.part:  # a row of books on the bottom board
         n = max(3, int(w / 0.08))
         parts += [Part("book", box((0.05, d * 0.7, 0.18), (x, 0, 0.12)), True)
@@ -254,9 +263,14 @@ def sofa(a: Attrs) -> list[Part]:
     w, h, d, seat = a.width, a.height, 0.85, 0.4
     parts = [Part("base", box((w, d, seat), (0, 0, seat / 2))),
              Part("back", box((w, 0.2, h - seat), (0, d / 2 - 0.1, (h + seat) / 2)))]
+    # seat and back cushions with clear gaps: generator 4's seat cushions touched, so one and three looked alike
+    # (generator 5)
     cw = (w - 0.04) / a.count
-    parts += [Part("cushion", box((cw - 0.04, d - 0.25, 0.1), (-w / 2 + 0.02 + cw * (i + 0.5), -0.1, seat + 0.05)),
-                   True) for i in range(a.count)]
+    xs = [-w / 2 + 0.02 + cw * (i + 0.5) for i in range(a.count)]
+    back = h - seat - 0.05
+    parts += [Part("cushion", box((cw * 0.8, d - 0.25, 0.12), (x, -0.1, seat + 0.06)), True) for x in xs]
+    parts += [Part("cushion", box((cw * 0.8, 0.08, back * 0.7), (x, d / 2 - 0.24, seat + 0.12 + back * 0.35)), True)
+              for x in xs]
     edge = w / 2
     if a.part:
         parts += [Part("arm", box((0.18, d, 0.62), (x, 0, 0.31))) for x in (-w / 2 - 0.09, w / 2 + 0.09)]
@@ -301,8 +315,10 @@ def bed(a: Attrs) -> list[Part]:
     parts = [Part("frame", box((w, length, 0.3), (0, 0, 0.15))),
              Part("mattress", box((w * 0.96, length * 0.95, 0.2), (0, 0, 0.4)), True),
              Part("headboard", box((w, 0.06, h), (0, length / 2, h / 2)))]
+    # pillows with gaps between them, high enough to show above the mattress: at 96 px generator 4's touched and
+    # lay flat, so one pillow and three looked alike from every view (generator 5)
     pw = w * 0.9 / a.count
-    parts += [Part("pillow", box((pw * 0.85, 0.3, 0.1), (x, length / 2 - 0.25, 0.55))) for x in
+    parts += [Part("pillow", box((pw * 0.6, 0.35, 0.18), (x, length / 2 - 0.3, 0.59))) for x in
               spread(a.count, -w * 0.45 - pw / 2, w * 0.45 + pw / 2)]
     if a.part:
         parts.append(Part("footboard", box((w, 0.05, 0.6), (0, -length / 2, 0.3))))
