@@ -153,6 +153,13 @@ def load_truth(files: tuple[Path, ...]) -> dict[str, dict[str, Any]]:
     return truth
 
 
+def count_shown_at(category: str, views: tuple[int, ...]) -> list[int]:
+    """The positions in ``views`` whose screenshot shows the category's count (``COUNT_SHOWN_IN``; every view for a
+    category the table lacks)."""
+    shown = COUNT_SHOWN_IN.get(category, views)
+    return [k for k, v in enumerate(views) if v in shown]
+
+
 def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]], views: tuple[int, ...],
                  count_where_visible: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
     """Per object and view, the class of every head (IGNORE where there is no ground truth), and class counts.
@@ -172,7 +179,8 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
         targets["part"][i] = int(rec["part"])
         targets[COUNT_VALUE][i] = rec["count"]
         if count_where_visible:
-            hidden = torch.tensor([v not in COUNT_SHOWN_IN.get(rec["category"], views) for v in views])
+            hidden = torch.ones(len(views), dtype=torch.bool)
+            hidden[count_shown_at(rec["category"], views)] = False
             targets["count"][i, hidden] = IGNORE
             targets[COUNT_VALUE][i, hidden] = IGNORE
         targets["side_visible"][i] = torch.where(shows, 1, IGNORE) if rec["side"] else 0
@@ -193,8 +201,7 @@ def count_view_choices(kinds: list[str | None], targets: list[tuple[Path, str]],
     out = {}
     for i, (kind, (_, target)) in enumerate(zip(kinds, targets, strict=True)):
         if kind in COUNT_KINDS and target in records:
-            shown = COUNT_SHOWN_IN.get(records[target]["category"], cfg.views)
-            out[i] = [k for k, v in enumerate(cfg.views) if v in shown] or list(range(len(cfg.views)))
+            out[i] = count_shown_at(records[target]["category"], cfg.views) or list(range(len(cfg.views)))
     return out
 
 
