@@ -28,7 +28,7 @@ study: bootstrap
 
 test: bootstrap
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n auto
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 bench: bootstrap
 	$(BIN)/python benchmarks/extract.py

@@ -18,8 +18,9 @@ from pathlib import Path
 from snare_features import runtime
 
 # As the console script does, before torch loads: OpenMP threads that sleep while they wait. `make test` runs
-# `pytest -n auto`, one worker process per core; each gets its share of the cores (cores / workers torch threads,
-# as snare-feat gives N local workers), so the suite on a busy machine slows by its fair share, not 10x.
+# `pytest -n auto --dist loadgroup`, one worker process per core; each gets its share of the cores (cores / workers
+# torch threads, as snare-feat gives N local workers), so the suite on a busy machine slows by its fair share, not
+# 10x.
 runtime.quiet_openmp()
 
 import numpy as np  # noqa: E402
@@ -45,6 +46,12 @@ TINY_CONFIG = ROOT / "tests" / "data" / "tiny-clip.json"
 # 2-epoch tiny-store run takes 2-4 s instead of 10. The recipe's and the model's own tests keep the defaults.
 SMALL_MAGIC = {"width": 64, "heads": 4, "feedforward": 64, "head_hidden": 32, "layers": 1}
 SMALL_MAGIC_ARGS = tuple(arg for name, value in SMALL_MAGIC.items() for arg in ("--set", f"{name}={value}"))
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests marked ``long`` first (in their order): xdist hands tests out in collection order, so a test of minutes
+    collected last would run alone at the end while the other worker idles."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)
 
 
 def tiny_spec(precision: str = "fp32") -> EncoderSpec:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from magic_model.demo import DemoConfig, run_demo
+from magic_model.demo import DEMO_CONFIG, DemoConfig, run_demo
 from snare_features.producers.synth.folds import make_benchmark
 from snare_features.producers.synth.probe import (
     HIDDEN,
@@ -28,14 +28,24 @@ from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN,
 from snare_features.store import FeatureStore
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+ON_THE_DEMOS_WORKER = pytest.mark.xdist_group("probe_demo")  # with --dist loadgroup: one worker, one demo
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A scaled-down demo whose stand-in is warmed up long enough to learn something: 160 objects and a corpus of 160
+    at 64 px (the demo's model with image_size 64), 1,000 steps. About 3-4 minutes on one thread; measured
+    (2026-12-23): the one-sided part 76 % from the views that show it, 53 % from the one that hides it; 700 steps
+    with a corpus of 120 left them 61 and 55, 32 px 62 and 53. Every test of this module that reads a demo reads this
+    one, in one worker (``xdist_group``; `make test` runs ``--dist loadgroup``), so it is made once."""
     torch.set_num_threads(1)
-    out = tmp_path_factory.mktemp("probe") / "demo"
-    cfg = DemoConfig(out=out, objects=40, render_size=32, warmup_steps=3, pretrain_objects=0, epochs=1,
-                     progress=False, say=lambda _: None)
+    root = tmp_path_factory.mktemp("learned")
+    config = json.loads(DEMO_CONFIG.read_text())
+    config["vision_cfg"]["image_size"] = 64
+    (root / "demo-clip-64.json").write_text(json.dumps(config))
+    cfg = DemoConfig(out=root / "demo", objects=160, render_size=64, model=str(root / "demo-clip-64.json"),
+                     warmup_steps=1000, pretrain_objects=160, epochs=1, synth_workers=1, progress=False,
+                     say=lambda _: None)
     return run_demo(cfg)
 
 
@@ -43,6 +53,7 @@ def by_name(rows: list[dict]) -> dict[str, dict]:
     return {r["probe"].split(" (")[0]: r for r in rows}
 
 
+@ON_THE_DEMOS_WORKER
 def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_show_it(demo: dict) -> None:
     rows = by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"], texts=False))
     shown, hidden = rows[SHOWN], rows[HIDDEN]
@@ -50,6 +61,21 @@ def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_s
     assert shown["n"] == len(SIDE_SHOWN_IN) * held_out and hidden["n"] == len(SIDE_HIDDEN_IN) * held_out > 0
     assert {f"image view {k}: side" for k in range(8)} <= set(rows)
     assert all(r["accuracy"] is None or 0 <= r["accuracy"] <= 1 for r in rows.values())
+
+
+@pytest.mark.long
+@ON_THE_DEMOS_WORKER
+def test_a_warmed_up_stand_in_sees_the_one_sided_part_better_from_the_views_that_show_it(demo: dict) -> None:
+    """The paper's view context needs a part that some views show and others hide: on a real scaled-down demo (synth,
+    render, warm-up, extract), the probe reads the one-sided part from the views that face it well above what it reads
+    from the view that hides it, which stays near chance."""
+    rows = by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"],
+                               texts=False))
+    shown, hidden = rows[SHOWN], rows[HIDDEN]
+    table = format_probes(list(rows.values()))
+    assert shown["accuracy"] >= hidden["accuracy"] + 0.12, table
+    assert shown["accuracy"] >= shown["majority"] + 0.15, table  # learned, not the train split's most common class
+    assert hidden["accuracy"] <= 0.65, table
 
 
 def noise_features() -> tuple[dict[str, dict], list[str], list[int], np.ndarray]:
@@ -146,6 +172,7 @@ def test_every_row_carries_a_wilson_interval_over_its_independent_units_and_thre
     assert "met" in format_probes(list(rows.values())) and "95 % CI" in format_probes(list(rows.values()))
 
 
+@ON_THE_DEMOS_WORKER
 def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_model(demo: dict) -> None:
     """The store group records the warm-up (a stand-in, its steps, objectives and seed), as does the file beside
     its checkpoint; the checkpoint is weights only (loads with weights_only=True), without the auxiliary heads."""
@@ -154,7 +181,7 @@ def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_
     attrs = FeatureStore(demo["store"]).group(demo["encoder_key"]).attrs
     record = attrs["encoder_training"]
     assert record["stand_in"] is True and "not CLIP" in record["note"]
-    assert record["steps"] == 3 and record["seed"] == 0
+    assert record["steps"] == 1000 and record["seed"] == 0
     assert any("auxiliary heads" in o for o in record["objectives"])
     assert record == demo["encoder_training"]
     saved = json.loads(Path(demo["encoder_weights"]).with_suffix(".json").read_text())
@@ -164,6 +191,7 @@ def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_
     assert set(weights) == set(model.state_dict())  # no head's parameters among them
 
 
+@ON_THE_DEMOS_WORKER
 def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records_whether_it_did(demo: dict) -> None:
     """Besides the count's classes, the warm-up can regress the count with one linear unit (one direction for every
     category, so a probe can read an unseen category's count): its targets are the object's count from every view,
@@ -182,6 +210,7 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     assert not any(COUNT_VALUE in o for o in objectives(plain))
 
 
+@ON_THE_DEMOS_WORKER
 def test_the_warm_up_teaches_the_count_only_from_the_views_that_show_it(demo: dict) -> None:
     """From behind a bed its headboard hides the pillows: the count's heads get no target from the views that do not
     show the count (COUNT_SHOWN_IN), and a count description is paired with a view that shows it; the record says
