@@ -164,7 +164,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 truth.append(corpus / "objects.json")
             # ground truth is looked up for the warm-up's own objects only: the benchmark's TRAIN objects and the corpus
             warmup = WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed,
-                                  truth=tuple(truth))
+                                  truth=tuple(truth), device=cfg.device)
             contrastive_warmup(warmup, progress=cfg.progress)
             redone.append("warm-up")
             encoder_record = warmup_record(warmup)

@@ -1,5 +1,5 @@
-"""On a CUDA device (skipped, with the reason, where there is none): training with the tables on the GPU in
-bf16 and fp16, checkpoints that resume on the CPU, and extraction whose rows match the CPU's."""
+"""On a CUDA device (skipped, with the reason, where there is none): the stand-in's warm-up, training with the
+tables on the GPU in bf16 and fp16, checkpoints that resume on the CPU, and extraction whose rows match the CPU's."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_spec
+from conftest import make_screenshots, tiny_spec
 
 from magic_model.config import TrainConfig
 from magic_model.data import open_split
@@ -58,3 +58,22 @@ def test_cuda_encoder_rows_match_the_cpu(tiny_store) -> None:
     gpu = load_encoder(EncoderSpec(**{**tiny_spec().__dict__, "device": "cuda"}))
     images = torch.rand(4, 3, 64, 64)
     np.testing.assert_allclose(gpu.encode_images(images), cpu.encode_images(images), atol=1e-4)
+
+
+def test_the_stand_ins_warm_up_runs_on_cuda_and_saves_weights_the_cpu_loads(tmp_path: Path) -> None:
+    """The demo passes its --device to the warm-up (80 % of the demo on a 2-core CPU): on a GPU its steps run there
+    and the checkpoint is an ordinary CPU state_dict, without the heads; the record says where it ran."""
+    from magic_model.demo import DEMO_CONFIG
+    from snare_features.producers.synth import synthesize
+    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup, warmup_record
+
+    bench = tmp_path / "bench"
+    synthesize(bench, n_objects=24, render=False, progress=False)  # the folds and ground truth; views from PIL:
+    make_screenshots(bench / "screenshots", json.loads((bench / "objects.json").read_text()))  # no renderer needed
+    cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
+                       tmp_path / "w.pt", steps=3, truth=(bench / "objects.json",), device="cuda")
+    weights = torch.load(contrastive_warmup(cfg, progress=False), weights_only=True)
+    assert all(t.device.type == "cpu" for t in weights.values())
+    model = load_encoder(EncoderSpec(model=str(DEMO_CONFIG), pretrained="none", device="cpu")).model
+    assert set(weights) == set(model.state_dict())
+    assert warmup_record(cfg)["device"].startswith("cuda")

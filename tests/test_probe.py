@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from magic_model.demo import DEMO_CONFIG, DemoConfig, run_demo
+from snare_features.devices import resolve_device
 from snare_features.producers.synth.folds import make_benchmark
 from snare_features.producers.synth.probe import (
     HIDDEN,
@@ -182,6 +183,7 @@ def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_
     record = attrs["encoder_training"]
     assert record["stand_in"] is True and "not CLIP" in record["note"]
     assert record["steps"] == 1000 and record["seed"] == 0
+    assert record["device"] == str(resolve_device("auto"))  # the demo's --device, made concrete
     assert any("auxiliary heads" in o for o in record["objectives"])
     assert record == demo["encoder_training"]
     saved = json.loads(Path(demo["encoder_weights"]).with_suffix(".json").read_text())

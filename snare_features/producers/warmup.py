@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from snare_features.devices import resolve_device
 from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
@@ -81,6 +82,10 @@ class WarmupConfig:
     # 800-object benchmark (generator 5, 245 held-out objects) the exact count read 78.4 against 70.2 without it,
     # the unseen category's 74.6 against 52.4, the part 96.7 against 91.0 (docs/demo.md)
     count_where_visible: bool = True
+    # auto | cpu | cuda[:N] (parsed as everywhere, snare_features.devices). The views stay in host memory and a
+    # step's batch moves to the device; the weights are saved from the CPU. The demo passes its --device, so on a
+    # GPU machine its warm-up (80 % of the demo on a 2-core CPU) runs on the GPU
+    device: str = "cpu"
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -107,7 +112,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
-            "count_where_visible": cfg.count_where_visible,
+            "count_where_visible": cfg.count_where_visible, "device": str(resolve_device(cfg.device)),
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -209,7 +214,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     """Train the stand-in encoder (see the module docstring) and save its open_clip state_dict; returns the file."""
     import open_clip
 
-    encoder = load_encoder(EncoderSpec(model=cfg.model, pretrained="none", device="cpu"))
+    encoder = load_encoder(EncoderSpec(model=cfg.model, pretrained="none", device=cfg.device))
+    device = encoder.device
     # channels-last: a demo warm-up step took 131-171 ms against 198-235 contiguous, quiet (contention.py)
     model = encoder.model.train().to(memory_format=torch.channels_last)
     texts: list[str] = []
@@ -247,7 +253,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         if not cfg.count_weight:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
         width = model.visual.output_dim
-        heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()})
+        heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()}).to(device)
+        truth = {h: t.to(device) for h, t in truth.items()}
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
@@ -269,15 +276,17 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
         batch = images[rows, views]
         batch = augment_views(batch, rng) if cfg.augment else batch
-        raw = model.encode_image(batch.contiguous(memory_format=torch.channels_last))
+        raw = model.encode_image(batch.to(device).contiguous(memory_format=torch.channels_last))
         image_features = torch.nn.functional.normalize(raw, dim=-1)
-        text_features = model.encode_text(tokens[pick], normalize=True)
+        text_features = model.encode_text(tokens[pick].to(device), normalize=True)
+        rows, views = rows.to(device), views.to(device)  # to index the heads' targets
         scale = model.logit_scale.exp()
         target, distractor = image_features.chunk(2)
         loss = loss_fn(target, text_features, scale)
         if cfg.pair_weight:  # hard negatives: which of the two objects of its pair the description names
             logits = scale * torch.stack([(target * text_features).sum(-1), (distractor * text_features).sum(-1)], 1)
-            loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, torch.zeros_like(pick))
+            first = torch.zeros(len(pick), dtype=torch.long, device=device)  # the target is the first of the two
+            loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, first)
         if use_heads:
             aux = [torch.nn.functional.cross_entropy(heads[h](raw), truth[h][rows, views], ignore_index=IGNORE)
                    for h in HEADS if (truth[h][rows, views] != IGNORE).any()]
@@ -292,7 +301,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         schedule.step()
         bar.set_postfix(loss=f"{loss.item():.3f}")
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    model = model.to(memory_format=torch.contiguous_format)  # an ordinary checkpoint, whatever loads it
+    model = model.cpu().to(memory_format=torch.contiguous_format)  # an ordinary checkpoint, whatever loads it
     atomic_write(cfg.out, lambda tmp: torch.save(model.state_dict(), tmp))  # the heads are not part of it
     return cfg.out
 
