@@ -35,7 +35,7 @@ ON_THE_DEMOS_WORKER = pytest.mark.xdist_group("probe_demo")  # with --dist loadg
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """A scaled-down demo whose stand-in is warmed up long enough to learn something: 160 objects and a corpus of 160
-    at 64 px (the demo's model with image_size 64), 1,000 steps. About 3-4 minutes on one thread; measured
+    at 64 px (the demo's model with image_size 64), 1,000 steps. About 5 minutes on one thread; measured
     (2026-12-23): the one-sided part 76 % from the views that show it, 53 % from the one that hides it; 700 steps
     with a corpus of 120 left them 61 and 55, 32 px 62 and 53. Every test of this module that reads a demo reads this
     one, in one worker (``xdist_group``; `make test` runs ``--dist loadgroup``), so it is made once."""
@@ -54,9 +54,15 @@ def by_name(rows: list[dict]) -> dict[str, dict]:
     return {r["probe"].split(" (")[0]: r for r in rows}
 
 
+@pytest.fixture(scope="module")
+def demo_rows(demo: dict) -> dict[str, dict]:
+    """The image probes of the demo's store, by row name (fitted once for the tests that read them)."""
+    return by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"], texts=False))
+
+
 @ON_THE_DEMOS_WORKER
-def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_show_it(demo: dict) -> None:
-    rows = by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"], texts=False))
+def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_show_it(demo_rows: dict) -> None:
+    rows = demo_rows
     shown, hidden = rows[SHOWN], rows[HIDDEN]
     held_out = rows["image: side"]["n"]
     assert shown["n"] == len(SIDE_SHOWN_IN) * held_out and hidden["n"] == len(SIDE_HIDDEN_IN) * held_out > 0
@@ -66,12 +72,11 @@ def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_s
 
 @pytest.mark.long
 @ON_THE_DEMOS_WORKER
-def test_a_warmed_up_stand_in_sees_the_one_sided_part_better_from_the_views_that_show_it(demo: dict) -> None:
+def test_a_warmed_up_stand_in_sees_the_one_sided_part_better_from_the_views_that_show_it(demo_rows: dict) -> None:
     """The paper's view context needs a part that some views show and others hide: on a real scaled-down demo (synth,
     render, warm-up, extract), the probe reads the one-sided part from the views that face it well above what it reads
     from the view that hides it, which stays near chance."""
-    rows = by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"],
-                               texts=False))
+    rows = demo_rows
     shown, hidden = rows[SHOWN], rows[HIDDEN]
     table = format_probes(list(rows.values()))
     assert shown["accuracy"] >= hidden["accuracy"] + 0.12, table
