@@ -27,6 +27,12 @@ def demo(
     epochs: Annotated[int, typer.Option(min=1, help="Training epochs for MAGiC and MATCH.")] = _DEFAULT.epochs,
     warmup_steps: Annotated[int, typer.Option(
         min=1, help="Contrastive warm-up steps of the small encoder (without --pretrained).")] = _DEFAULT.warmup_steps,
+    render_size: Annotated[int, typer.Option(
+        min=8, help="Pixels of a rendered view's side (the encoder resizes views to its own input).")
+                           ] = _DEFAULT.render_size,
+    pretrain_objects: Annotated[int, typer.Option(
+        min=0, help="Objects of the warm-up's own corpus (other synthetic objects, none in the benchmark; without "
+                    "--pretrained).")] = _DEFAULT.pretrain_objects,
     seed: Annotated[int, typer.Option(help="Seed of the benchmark, the warm-up and training.")] = _DEFAULT.seed,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = None,
@@ -46,6 +52,6 @@ def demo(
     from magic_model.demo import run_demo
 
     on_interrupt(f"finished stages are kept in {out}; run `snare-feat demo --out {out}` again to resume")
-    run_demo(DemoConfig(out=out, objects=objects, model=model, pretrained=pretrained, epochs=epochs,
-                        warmup_steps=warmup_steps, seed=seed, device=device,
-                        precision=precision.value if precision else "auto"))
+    run_demo(DemoConfig(out=out, objects=objects, render_size=render_size, model=model, pretrained=pretrained,
+                        epochs=epochs, warmup_steps=warmup_steps, pretrain_objects=pretrain_objects, seed=seed,
+                        device=device, precision=precision.value if precision else "auto"))

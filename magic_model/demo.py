@@ -37,7 +37,10 @@ class DemoConfig:
     # 96 px (64 before): exact count held out 65-66 against 54-60 at 64 px, at 1,800 and 2,500 steps; a 96-px step
     # costs 1.43x, so 2,200 keeps the warm-up near its 64-px time (measured 2026-12-22, docs/demo.md)
     warmup_steps: int = 2200
-    pretrain_objects: int = 600  # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark
+    # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
+    # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged
+    # over views by +19.8, +11.2 and -3.1 points, taller by -13.0, -2.4 and 0 (docs/demo.md, 2026-12-23)
+    pretrain_objects: int = 600
     # At 20 epochs MAGiC's best validation came at epoch 9, MATCH's at 7 (the LR is constant after its warm-up, so a
     # 12-epoch run is the first 12 epochs of a 20-epoch one); 12 kept the 64-px demo near 10 minutes (the 96-px one
     # takes about 26 here, mostly its warm-up: docs/demo.md)

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import SMALL_MAGIC
+from conftest import SMALL_MAGIC, snare_feat_here
 
 from magic_model.demo import DemoConfig, run_demo
 from magic_model.rundir import read_config, read_metrics
@@ -17,27 +17,34 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
-    said: list[str] = []
-    cfg = DemoConfig(out=tmp_path / "demo", objects=24, render_size=32, warmup_steps=2, pretrain_objects=20,
-                     epochs=1, progress=False, say=said.append)
-    report = run_demo(cfg)
-    assert any("NOT CLIP" in line or "not CLIP" in line for line in said)
+    out = tmp_path / "demo"
+    cli_run = snare_feat_here("demo", "--out", out, "--objects", "24", "--render-size", "32", "--warmup-steps", "2",
+                            "--pretrain-objects", "20", "--epochs", "1")
+    assert cli_run.returncode == 0, cli_run.stderr
+    printed = cli_run.stdout.splitlines()
+    assert any("NOT CLIP" in line or "not CLIP" in line for line in printed)
+    assert "a separate corpus of 20 other synthetic objects" in cli_run.stdout
+    report = json.loads((out / "report.json").read_text())
     assert set(report["results"]) == {"magic", "match"}
     for result in report["results"].values():
         for split in ("val", "test"):
             acc = result[split]
             assert acc["n"] > 0 and 0 <= acc["all"] <= 1
-    assert (tmp_path / "demo" / "curves.png").stat().st_size > 0
-    assert json.loads((tmp_path / "demo" / "report.json").read_text())["results"] == report["results"]
+    assert (out / "curves.png").stat().st_size > 0
     store = FeatureStore(report["store"])
     assert verify_store(store) == [] and store.group(report["encoder_key"]).n_views == 8
-    (table,) = [line for line in said if "visual" in line and "blind" in line]
-    assert "magic" in table and "match" in table
-    assert said[-1].startswith("time: ") and set(report["stage_seconds"]) == {
+    header = next(k for k, line in enumerate(printed) if line.split()[:4] == ["model", "split", "visual", "blind"])
+    assert [line.split()[:2] for line in printed[header + 1:header + 5]] == [
+        ["magic", "val"], ["magic", "test"], ["match", "val"], ["match", "test"]]
+    assert printed[-1].startswith("time: ") and set(report["stage_seconds"]) == {
         "synth+render", "warm-up", "extract", "train+eval magic", "train+eval match"}
 
-    said.clear()
-    again = run_demo(cfg)  # every stage finds its work done: report.json keeps the timings of the run that did it
+    # the same settings through the Python API: every stage finds its work done (so each option of the console
+    # script reached the demo as the API's field), and report.json keeps the timings of the run that did it
+    said: list[str] = []
+    cfg = DemoConfig(out=out, objects=24, render_size=32, warmup_steps=2, pretrain_objects=20, epochs=1,
+                     progress=False, say=said.append)
+    again = run_demo(cfg)
     assert again["results"] == report["results"]
     kept = json.loads((tmp_path / "demo" / "report.json").read_text())
     assert (kept["seconds"], kept["stage_seconds"]) == (report["seconds"], report["stage_seconds"])
