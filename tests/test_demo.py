@@ -46,7 +46,7 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
                      progress=False, say=said.append)
     again = run_demo(cfg)
     assert again["results"] == report["results"]
-    kept = json.loads((tmp_path / "demo" / "report.json").read_text())
+    kept = json.loads((out / "report.json").read_text())
     assert (kept["seconds"], kept["stage_seconds"]) == (report["seconds"], report["stage_seconds"])
     assert "every stage found its work done" in said[-1]
 
@@ -55,7 +55,7 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
     assert changed["encoder_key"] != report["encoder_key"]
     assert sum("training it again" in line for line in said) == 2
     for model in ("magic", "match"):
-        run = tmp_path / "demo" / "runs" / model
+        run = out / "runs" / model
         assert [r["epoch"] for r in read_metrics(run) if "val_all" in r][-1] == 2
         assert read_config(run)["config"]["encoder"] == changed["encoder_key"]
 
@@ -67,7 +67,7 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
     assert load_group_encoder(first, device="cpu").spec.pretrained == report["encoder_weights"]
 
     probe = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "probe.py"), "--benchmark",
-                            str(tmp_path / "demo" / "benchmark"), "--store", changed["store"], "--encoder",
+                            str(out / "benchmark"), "--store", changed["store"], "--encoder",
                             changed["encoder_key"], "--json",
                             str(tmp_path / "probe.json")], capture_output=True, text=True, timeout=300)
     assert probe.returncode == 0, probe.stderr  # the feature probe reads a real demo's benchmark and store
@@ -111,7 +111,7 @@ def test_the_demo_never_removes_a_run_it_did_not_make(tiny_store, tmp_path, one_
 
 
 def test_demo_into_a_folder_that_is_not_ours_is_refused(tmp_path):
-    from conftest import one_line_error, snare_feat_here
+    from conftest import one_line_error
 
     theirs = tmp_path / "theirs"
     theirs.mkdir()

@@ -254,7 +254,6 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()}).to(device)
-        truth = {h: t.to(device) for h, t in truth.items()}
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
@@ -279,7 +278,6 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         raw = model.encode_image(batch.to(device).contiguous(memory_format=torch.channels_last))
         image_features = torch.nn.functional.normalize(raw, dim=-1)
         text_features = model.encode_text(tokens[pick].to(device), normalize=True)
-        rows, views = rows.to(device), views.to(device)  # to index the heads' targets
         scale = model.logit_scale.exp()
         target, distractor = image_features.chunk(2)
         loss = loss_fn(target, text_features, scale)
@@ -287,13 +285,15 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             logits = scale * torch.stack([(target * text_features).sum(-1), (distractor * text_features).sum(-1)], 1)
             first = torch.zeros(len(pick), dtype=torch.long, device=device)  # the target is the first of the two
             loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, first)
-        if use_heads:
-            aux = [torch.nn.functional.cross_entropy(heads[h](raw), truth[h][rows, views], ignore_index=IGNORE)
-                   for h in HEADS if (truth[h][rows, views] != IGNORE).any()]
-            if COUNT_VALUE in truth and (known_now := truth[COUNT_VALUE][rows, views] != IGNORE).any():
-                value = (truth[COUNT_VALUE][rows, views][known_now].float() - count_mean) / count_std
-                aux.append(cfg.count_weight
-                           * torch.nn.functional.mse_loss(heads[COUNT_VALUE](raw[known_now]).squeeze(-1), value))
+        if use_heads:  # the step's targets are gathered on the host: which heads have one is known without a GPU sync
+            now = {h: t[rows, views] for h, t in truth.items()}
+            aux = [torch.nn.functional.cross_entropy(heads[h](raw), now[h].to(device), ignore_index=IGNORE)
+                   for h in HEADS if (now[h] != IGNORE).any()]
+            if COUNT_VALUE in now and (known_now := now[COUNT_VALUE] != IGNORE).any():
+                value = (now[COUNT_VALUE][known_now].float() - count_mean) / count_std
+                known_rows = known_now.nonzero().squeeze(1).to(device)  # an index, not a mask: no sync on a GPU
+                aux.append(cfg.count_weight * torch.nn.functional.mse_loss(
+                    heads[COUNT_VALUE](raw[known_rows]).squeeze(-1), value.to(device)))
             loss = loss + cfg.aux_weight * torch.stack(aux).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
