@@ -24,6 +24,7 @@ from snare_features.producers.synth.probe import (
     interval,
     probe_store,
     verdict,
+    with_interval,
 )
 from snare_features.producers.synth.shapes import SIDE_HIDDEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.store import FeatureStore
@@ -178,6 +179,37 @@ def test_every_row_carries_a_wilson_interval_over_its_independent_units_and_thre
     assert "met" in format_probes(list(rows.values())) and "95 % CI" in format_probes(list(rows.values()))
 
 
+def test_an_interval_widens_where_a_probe_misreads_whole_families() -> None:
+    """A family's objects share most attributes, so a probe's misses come by families (on the default demo the
+    one-sided part's read 0-5 of a family's 7): the interval is the Wilson one over objects widened to scipy's
+    bootstrap over the held-out families, which is what 14 families, not 96 objects, can settle."""
+    from scipy.stats import bootstrap
+
+    def by_family(hits: list[int]) -> dict:
+        return with_interval({"probe": "image: part", "accuracy": sum(hits) / (7 * len(hits))}, 7 * len(hits),
+                             {"hits": hits, "n": [7] * len(hits)})
+
+    clustered = by_family([7] * 13 + [0])  # one family misread whole: 91 of 98
+    spread = by_family([6] * 7 + [7] * 7)  # the same 7 misses, one in each of 7 families: 91 of 98
+    wilson = interval(91 / 98, 98)
+    assert spread["ci"][0] == pytest.approx(wilson[0])  # families alike: the bootstrap's low end is above Wilson's
+    assert verdict(spread) == "met"  # part >= 85: Wilson's 86-96 settles it
+    assert clustered["ci"][0] < 0.8 < wilson[0] and clustered["ci"][1] >= wilson[1]
+    assert verdict(clustered) == "met (not settled)"
+    expected = bootstrap((np.array([7] * 13 + [0]), np.full(14, 7)), lambda h, k, axis=-1: h.sum(axis) / k.sum(axis),
+                         paired=True, vectorized=True, n_resamples=4000, method="percentile",
+                         rng=np.random.default_rng(0)).confidence_interval
+    assert clustered["ci"][0] == pytest.approx(expected.low)
+    # the probes' rows carry their families' hits; a summary over views sums them over its views
+    records, ids, views, features = noise_features()
+    rows = by_name(image_probes(records, features, ids, views))
+    held = [i for i in ids if records[i]["split"] != "train"]
+    assert sum(rows["image: side"]["families"]["n"]) == len(held)
+    assert len(rows["image: side"]["families"]["n"]) == len({records[i]["family"] for i in held})
+    assert sum(rows[SHOWN]["families"]["n"]) == len(SIDE_SHOWN_IN) * len(held)
+    assert sum(rows[SHOWN]["families"]["hits"]) == round(rows[SHOWN]["accuracy"] * rows[SHOWN]["n"])
+
+
 @ON_THE_DEMOS_WORKER
 def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_model(demo: dict) -> None:
     """The store group records the warm-up (a stand-in, its steps, objectives and seed), as does the file beside
@@ -215,6 +247,30 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     assert any(f"{COUNT_VALUE} x0.3" in o for o in demo["encoder_training"]["objectives"])
     plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), count_weight=0)
     assert not any(COUNT_VALUE in o for o in objectives(plain))
+
+
+def test_the_warm_up_can_teach_the_one_sided_part_in_view_from_every_view_its_category_shows_it_from() -> None:
+    """With side_where_seen, the visibility head's "in view" targets are the category's SIDE_SEEN_IN (a bed's
+    profile views 6 and 10 too, a sofa's 7-9 only), the other views of an object with the part have none, and an
+    object without it is "not in view" from everywhere; without it, every category's are the shared views 7-9."""
+    from snare_features.producers.synth.shapes import SIDE_SEEN_IN
+    from snare_features.producers.warmup import IGNORE, WarmupConfig, head_targets, objectives
+
+    truth = {"bed": {"category": "bed", "colour": "red", "part": True, "side": True, "count": 3, "sticker": 1},
+             "sofa": {"category": "sofa", "colour": "blue", "part": False, "side": True, "count": 1, "sticker": 1},
+             "none": {"category": "bed", "colour": "blue", "part": False, "side": False, "count": 1, "sticker": -1}}
+    views = tuple(range(6, 14))
+    objects = [(Path("shots"), o) for o in truth]
+    seen, _ = head_targets(objects, truth, views, side_where_seen=True)
+    shared, _ = head_targets(objects, truth, views)
+    for k, category in enumerate(("bed", "sofa")):
+        assert seen["side_visible"][k].tolist() == [1 if v in SIDE_SEEN_IN[category] else IGNORE for v in views]
+        assert shared["side_visible"][k].tolist() == [1 if v in SIDE_SHOWN_IN else IGNORE for v in views]
+    assert SIDE_SEEN_IN["bed"] != SIDE_SHOWN_IN == SIDE_SEEN_IN["sofa"]
+    assert (seen["side_visible"][2] == 0).all() and (shared["side_visible"][2] == 0).all()
+    on = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_where_seen=True)
+    assert any("every view its category shows it from" in o for o in objectives(on))
+    assert not any("every view its category" in o for o in objectives(on.__class__("m", (), Path("w.pt"))))
 
 
 @ON_THE_DEMOS_WORKER

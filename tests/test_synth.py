@@ -22,6 +22,7 @@ from snare_features.producers.synth.shapes import (
     COUNT_SHOWN_IN,
     PALETTE,
     SIDE,
+    SIDE_SEEN_IN,
     SIDE_SHOWN_IN,
     STICKER_PAINT,
     Attrs,
@@ -261,6 +262,24 @@ def test_one_sided_part_is_seen_from_some_ring_views_and_hidden_from_others(cate
     counts = ((r > 100) & (b > 100) & (g < 80)).sum(axis=(1, 2))
     assert counts[2] >= 5, counts  # azimuth 90 faces the +X side
     assert counts[6] == 0, counts  # azimuth 270: the body is in front of it
+
+
+@pytest.mark.parametrize("category", sorted(CATEGORIES))
+def test_the_one_sided_part_is_seen_exactly_from_the_views_its_category_names(category: str) -> None:
+    """The warm-up teaches "the one-sided part is in view" from SIDE_SEEN_IN: at the demo's 96 px the part covers 10
+    px or more there at every corner of the category's proportions, and less than 10 px in some corner elsewhere, so
+    the table names what the renders show; it holds the views 7-9 that every category shares."""
+    cat = CATEGORIES[category]
+    covered = []
+    for height in cat.height:
+        for width in cat.width:
+            attrs = Attrs(category, float(height), float(width), max(cat.counts), True, True, "grey")
+            views = np.stack(render_views(build_mesh(attrs, {SIDE: (255, 0, 255, 255)}), 96)[6:]).astype(int)
+            r, g, b = (views[..., i] for i in range(3))
+            covered.append(((r > 100) & (b > 100) & (g < 80)).sum(axis=(1, 2)))
+    seen = tuple(int(k) + 6 for k in np.nonzero(np.min(covered, axis=0) >= 10)[0])
+    assert seen == SIDE_SEEN_IN[category], np.min(covered, axis=0)
+    assert set(SIDE_SHOWN_IN) <= set(seen) and 12 not in seen
 
 
 @pytest.mark.parametrize("category", sorted(CATEGORIES))

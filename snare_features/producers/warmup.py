@@ -36,7 +36,7 @@ from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
-from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SHOWN_IN, sticker_visible_in
+from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
 RECIPE = ("stand-in v6: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
@@ -82,6 +82,9 @@ class WarmupConfig:
     # 800-object benchmark (generator 5, 245 held-out objects) the exact count read 78.4 against 70.2 without it,
     # the unseen category's 74.6 against 52.4, the part 96.7 against 91.0 (docs/demo.md)
     count_where_visible: bool = True
+    # the one-sided part's visibility head learns "seen" from every view its category shows it from
+    # (``SIDE_SEEN_IN``: the profile views 6 and 10 too, for most), not only from the views 7-9 every category shares
+    side_where_seen: bool = False
     # auto | cpu | cuda[:N] (parsed as everywhere, snare_features.devices). The views stay in host memory and a
     # step's batch moves to the device; the weights are saved from the CPU. The demo passes its --device, so on a
     # GPU machine its warm-up (80 % of the demo on a 2-core CPU) runs on the GPU
@@ -103,6 +106,8 @@ def objectives(cfg: WarmupConfig) -> list[str]:
     if cfg.truth and cfg.count_where_visible:
         out.append("the count taught from the views that show it: its heads' targets there only, and count "
                    "descriptions paired with such a view")
+    if cfg.truth and cfg.aux_weight and cfg.side_where_seen:
+        out.append("the one-sided part's visibility taught from every view its category shows it from")
     return out
 
 
@@ -112,7 +117,8 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
-            "count_where_visible": cfg.count_where_visible, "device": str(resolve_device(cfg.device)),
+            "count_where_visible": cfg.count_where_visible, "side_where_seen": cfg.side_where_seen,
+            "device": str(resolve_device(cfg.device)),
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -166,7 +172,8 @@ def count_shown_at(category: str, views: tuple[int, ...]) -> list[int]:
 
 
 def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]], views: tuple[int, ...],
-                 count_where_visible: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
+                 count_where_visible: bool = False, side_where_seen: bool = False,
+                 ) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
     """Per object and view, the class of every head (IGNORE where there is no ground truth), and class counts.
     The one-sided part's visibility is 1 where the view shows it, 0 where the object has none, and unknown (IGNORE)
     where the object has it but the view does not face it: that view is not taught to hide it, only measured. The
@@ -188,7 +195,9 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
             hidden[count_shown_at(rec["category"], views)] = False
             targets["count"][i, hidden] = IGNORE
             targets[COUNT_VALUE][i, hidden] = IGNORE
-        targets["side_visible"][i] = torch.where(shows, 1, IGNORE) if rec["side"] else 0
+        seen = torch.tensor([v in SIDE_SEEN_IN.get(rec["category"], SIDE_SHOWN_IN) for v in views]) \
+            if side_where_seen else shows
+        targets["side_visible"][i] = torch.where(seen, 1, IGNORE) if rec["side"] else 0
         facing, opposite = sticker_visible_in(rec["sticker"])
         targets["sticker_visible"][i] = torch.tensor([1 if v in facing else 0 if v in opposite else IGNORE
                                                       for v in views])
@@ -247,7 +256,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     use_heads = bool(cfg.truth) and cfg.aux_weight > 0
     truth, heads = {}, torch.nn.ModuleDict()
     if use_heads:
-        truth, sizes = head_targets(objects, records, cfg.views, cfg.count_where_visible)
+        truth, sizes = head_targets(objects, records, cfg.views, cfg.count_where_visible, cfg.side_where_seen)
         counts = truth[COUNT_VALUE][truth[COUNT_VALUE] != IGNORE].float()
         count_mean, count_std = (counts.mean(), counts.std() + 1e-6) if counts.numel() > 1 else (0.0, 1.0)
         if not cfg.count_weight:

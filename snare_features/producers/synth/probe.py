@@ -15,10 +15,12 @@ Each probe is an L2 logistic regression fitted on train objects (or train descri
   it): what a view-by-view model can read and a pooled one may not;
 - texts (pooled embedding, and the token features MAGiC reads, averaged): what each kind of description says.
 
-Every row carries a 95 % Wilson interval over its independent units (objects; pairs, not their two orders; for a
-summary over views, the objects of one view, since the views of an object are not independent draws), and the rows
-that issue 21 sets a threshold for say whether it is met and whether the interval settles it: on 96 held-out
-objects an accuracy of 85 % is +- 7 points, so one run cannot tell 80 from 85.
+Every row carries a 95 % interval: the Wilson interval over its independent units (objects; pairs, not their two
+orders; for a summary over views, the objects of one view, since the views of an object are not independent draws),
+widened to a bootstrap over the held-out families where that is wider, since a family's objects share most
+attributes and a probe misreads them together. The rows that issue 21 sets a threshold for say whether it is met
+and whether the interval settles it: on the default demo's 96 held-out objects (14 families) an accuracy of 85 % is
+about +- 10 points, so one run cannot tell 80 from 85.
 """
 
 from __future__ import annotations
@@ -55,10 +57,36 @@ def interval(accuracy: float, units: int, confidence: float = 0.95) -> tuple[flo
     return float(ci.low), float(ci.high)
 
 
-def with_interval(row: dict[str, Any], units: int) -> dict[str, Any]:
-    """The row with its interval (`ci`, over `units`: the independent examples behind its accuracy)."""
+def family_interval(hits: np.ndarray, n: np.ndarray, confidence: float = 0.95) -> tuple[float, float] | None:
+    """Percentile bootstrap of hits / n over held-out families, resampled whole (scipy's bootstrap, a fixed seed):
+    a family's objects share most attributes, so a probe that misreads one misreads most of them; None under two."""
+    if len(n) < 2:
+        return None
+    from scipy.stats import bootstrap
+
+    def accuracy(h: np.ndarray, k: np.ndarray, axis: int = -1) -> np.ndarray:
+        return h.sum(axis) / k.sum(axis)
+
+    ci = bootstrap((hits, n), accuracy, paired=True, vectorized=True, n_resamples=4000, method="percentile",
+                   confidence_level=confidence, rng=np.random.default_rng(0)).confidence_interval
+    return float(ci.low), float(ci.high)
+
+
+def with_interval(row: dict[str, Any], units: int, families: dict[str, list[int]] | None = None) -> dict[str, Any]:
+    """The row with its interval (`ci`): the Wilson interval over `units`, the independent examples behind its
+    accuracy, widened to the bootstrap over held-out `families` (their hits and examples) where that is wider."""
     ok = row["accuracy"] is not None and units > 0
-    return row | {"units": units, "ci": list(interval(row["accuracy"], units)) if ok else None}
+    ci = list(interval(row["accuracy"], units)) if ok else None
+    by_family = family_interval(np.array(families["hits"]), np.array(families["n"])) if ok and families else None
+    if ci and by_family:
+        ci = [min(ci[0], by_family[0]), max(ci[1], by_family[1])]
+    return row | {"units": units, "ci": ci} | ({"families": families} if families else {})
+
+
+def hits_by_family(correct: np.ndarray, groups: np.ndarray) -> dict[str, list[int]]:
+    """Per held-out family (sorted by id), its examples' hits and their number."""
+    _, which = np.unique(groups, return_inverse=True)
+    return {"hits": np.bincount(which, weights=correct).astype(int).tolist(), "n": np.bincount(which).tolist()}
 
 
 def target_of(row: dict[str, Any]) -> tuple[str, float] | None:
@@ -132,20 +160,26 @@ def score(name: str, x: np.ndarray, y: np.ndarray, held: np.ndarray,
     l2 = choose_l2(x[~held], y[~held], groups[~held]) if groups is not None else L2_GRID[0]
     predicted = fit_probe(x[~held], y[~held], x[held], l2)
     values, counts = np.unique(y[~held], return_counts=True)
-    return with_interval({"probe": name, "accuracy": float((predicted == y[held]).mean()),
-                          "majority": float((y[held] == values[counts.argmax()]).mean()), "n": int(held.sum())}, units)
+    correct = predicted == y[held]
+    return with_interval({"probe": name, "accuracy": float(correct.mean()),
+                          "majority": float((y[held] == values[counts.argmax()]).mean()), "n": int(held.sum())}, units,
+                         hits_by_family(correct, groups[held]) if groups is not None else None)
 
 
 def summary_row(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean accuracy and majority over some per-view rows (their probes are fitted view by view); the interval is
-    over one view's units, the same objects seen again from the other views not counted as new ones."""
+    over one view's units, the same objects seen again from the other views not counted as new ones, and over the
+    families, their hits summed over the views."""
     done = [r for r in rows if r["accuracy"] is not None]
     units = max((r["units"] for r in rows), default=0)
     if not done:
         return with_interval({"probe": name, "accuracy": None, "majority": None, "n": sum(r["n"] for r in rows)}, units)
+    families = None
+    if all("families" in r for r in done) and len({len(r["families"]["n"]) for r in done}) == 1:
+        families = {k: np.sum([r["families"][k] for r in done], axis=0).tolist() for k in ("hits", "n")}
     return with_interval({"probe": name, "accuracy": float(np.mean([r["accuracy"] for r in done])),
                           "majority": float(np.mean([r["majority"] for r in done])), "n": sum(r["n"] for r in done)},
-                         units)
+                         units, families)
 
 
 def image_probes(objects: dict[str, dict], images: np.ndarray, ids: list[str],

@@ -39,6 +39,16 @@ SIDE = "side"  # name of the one-sided part, so tests and analysis can find it
 # and 13 see a sliver of it (0-43 px) and views 6 and 10 its profile (0-105 px), so they are neither.
 SIDE_SHOWN_IN = (7, 8, 9)
 SIDE_HIDDEN_IN = (12,)
+# the ring views from which a category's one-sided part covers 10 px or more at 96 px at every corner of its
+# proportions (tests/test_synth.py renders them; its count and part, tried too, change none): the profile views 6
+# and 10 as well, for most, and the slivers of 11 and 13 where they are large; the lamp's switch box is the
+# smallest, 12-24 px in views 7-9. What the warm-up's visibility head can learn from
+# (``WarmupConfig.side_where_seen``); the probe's showing views stay SIDE_SHOWN_IN, shared by every category
+SIDE_SEEN_IN: dict[str, tuple[int, ...]] = {
+    "bed": (6, 7, 8, 9, 10), "bench": (6, 7, 8, 9, 10, 11, 13), "bookshelf": (6, 7, 8, 9, 10),
+    "bottle": (6, 7, 8, 9, 10), "chair": (6, 7, 8, 9, 10), "dresser": (6, 7, 8, 9, 10), "lamp": (6, 7, 8, 9, 10),
+    "mug": (6, 7, 8, 9, 10), "sofa": (7, 8, 9), "table": (6, 7, 8, 9, 10, 11, 13), "trash_can": (6, 7, 8, 9, 10),
+    "vase": (6, 7, 8, 9, 10)}
 # the ring views from which a category's count shows: each two of its counts differ by 20 px or more at 96 px
 # (proportions the category's mean, with and without the part; tests/test_synth.py renders them). A dresser's
 # drawers, a bed's pillows behind its headboard, a sofa's cushions behind its back are not there to count from behind
