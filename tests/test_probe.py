@@ -149,9 +149,10 @@ def test_the_exact_count_is_split_by_whether_the_probes_train_objects_hold_the_c
 
 def test_every_row_carries_a_wilson_interval_over_its_independent_units_and_thresholds_say_if_it_settles_them(
         ) -> None:
-    """One run on 96 held-out objects cannot tell 80 % from 85 %: rows carry scipy's Wilson interval over their
-    independent units (objects; pairs, not their two orders; for a summary over views, the objects of one view), and
-    a threshold's verdict says when the interval holds it."""
+    """One run on 96 held-out objects cannot tell 80 % from 85 %: rows carry scipy's Wilson interval (widened where a
+    probe misreads whole families: the next test) over their independent units (objects; pairs, not their two
+    orders; for a summary over views, the objects of one view), and a threshold's verdict says when the interval
+    holds it."""
     from scipy.stats import binomtest
 
     records, ids, views, features = noise_features()
