@@ -271,7 +271,7 @@ def test_the_warm_up_can_teach_the_one_sided_part_in_view_from_every_view_its_ca
     assert (seen["side_visible"][2] == 0).all() and (shared["side_visible"][2] == 0).all()
     on = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_where_seen=True)
     assert any("every view its category shows it from" in o for o in objectives(on))
-    assert not any("every view its category" in o for o in objectives(on.__class__("m", (), Path("w.pt"))))
+    assert not any("every view its category" in o for o in objectives(WarmupConfig("m", (), Path("w.pt"))))
 
 
 @ON_THE_DEMOS_WORKER

@@ -183,6 +183,8 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
     classes = {h: sorted({r[h] for r in known}, key=str) for h in ("category", "colour", "count")}
     targets = {h: torch.full((len(objects), len(views)), IGNORE, dtype=torch.long) for h in (*HEADS, COUNT_VALUE)}
     shows = torch.tensor([v in SIDE_SHOWN_IN for v in views])
+    seen_in = {c: torch.tensor([v in SIDE_SEEN_IN.get(c, SIDE_SHOWN_IN) for v in views])
+               for c in classes["category"]} if side_where_seen else {}
     for i, rec in enumerate(records):
         if rec is None:
             continue
@@ -195,9 +197,7 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
             hidden[count_shown_at(rec["category"], views)] = False
             targets["count"][i, hidden] = IGNORE
             targets[COUNT_VALUE][i, hidden] = IGNORE
-        seen = torch.tensor([v in SIDE_SEEN_IN.get(rec["category"], SIDE_SHOWN_IN) for v in views]) \
-            if side_where_seen else shows
-        targets["side_visible"][i] = torch.where(seen, 1, IGNORE) if rec["side"] else 0
+        targets["side_visible"][i] = torch.where(seen_in.get(rec["category"], shows), 1, IGNORE) if rec["side"] else 0
         facing, opposite = sticker_visible_in(rec["sticker"])
         targets["sticker_visible"][i] = torch.tensor([1 if v in facing else 0 if v in opposite else IGNORE
                                                       for v in views])
