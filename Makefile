@@ -2,7 +2,7 @@
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test study lint bench bootstrap
+.PHONY: demo test test-long study lint bench bootstrap
 
 $(VENV)/.bootstrapped: requirements.lock pyproject.toml scripts/bootstrap.sh
 	bash scripts/bootstrap.sh
@@ -26,9 +26,14 @@ study: bootstrap
 		--epochs 10 --warmup-steps 100 --variants no-view-context,no-object-context,match --views "" \
 		--out $(STUDY_OUT)/study
 
+# The suite without the tests marked `long` (a warm-up that must learn, whose outcome varies with the CPU's floating
+# point: docs/demo.md); `make test-long` runs those.
 test: bootstrap
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n auto --dist loadgroup
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup -m "not long"
+
+test-long: bootstrap
+	$(BIN)/python -m pytest -q -m long
 
 bench: bootstrap
 	$(BIN)/python benchmarks/extract.py

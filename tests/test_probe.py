@@ -31,23 +31,34 @@ from snare_features.store import FeatureStore
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 ON_THE_DEMOS_WORKER = pytest.mark.xdist_group("probe_demo")  # with --dist loadgroup: one worker, one demo
+# The long test's demo: 160 objects and a corpus of 160 at 64 px (the demo's model with image_size 64), 1,000 warm-up
+# steps, about 5 minutes on one thread. What it learns varies from draw to draw and from CPU to CPU (their floating
+# point differs, so the trajectory does): the showing views read 11.5-23.1 points above the hiding one over seven
+# draws (docs/demo.md), 64.6-76.2 % against a majority class of 44.9. Bigger settings tried were no steadier: 480
+# objects (probe's majority 63.9, showing views 65-69), 96 px and 1,500 steps (gaps 8.8 and 16.3).
+LEARNED_DEMO = {"objects": 160, "render_size": 64, "warmup_steps": 1000, "pretrain_objects": 160}
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """A scaled-down demo whose stand-in is warmed up long enough to learn something: 160 objects and a corpus of 160
-    at 64 px (the demo's model with image_size 64), 1,000 steps. About 5 minutes on one thread; measured
-    (2026-12-23): the one-sided part 76 % from the views that show it, 53 % from the one that hides it; 700 steps
-    with a corpus of 120 left them 61 and 55, 32 px 62 and 53. Every test of this module that reads a demo reads this
-    one, in one worker (``xdist_group``; `make test` runs ``--dist loadgroup``), so it is made once."""
+    """A scaled-down demo whose stand-in is warmed up for 3 steps: real synth, render, warm-up and extract, for the
+    tests that check what the demo writes and records, not what its encoder learned (seconds, not minutes)."""
+    torch.set_num_threads(1)
+    cfg = DemoConfig(out=tmp_path_factory.mktemp("probe") / "demo", objects=40, render_size=32, warmup_steps=3,
+                     pretrain_objects=0, epochs=1, synth_workers=1, progress=False, say=lambda _: None)
+    return run_demo(cfg)
+
+
+@pytest.fixture(scope="module")
+def learned_demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """LEARNED_DEMO: a scaled-down demo whose stand-in is warmed up long enough to see the one-sided part."""
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("learned")
     config = json.loads(DEMO_CONFIG.read_text())
-    config["vision_cfg"]["image_size"] = 64
-    (root / "demo-clip-64.json").write_text(json.dumps(config))
-    cfg = DemoConfig(out=root / "demo", objects=160, render_size=64, model=str(root / "demo-clip-64.json"),
-                     warmup_steps=1000, pretrain_objects=160, epochs=1, synth_workers=1, progress=False,
-                     say=lambda _: None)
+    config["vision_cfg"]["image_size"] = LEARNED_DEMO["render_size"]
+    (root / "demo-clip.json").write_text(json.dumps(config))
+    cfg = DemoConfig(out=root / "demo", model=str(root / "demo-clip.json"), epochs=1, synth_workers=1,
+                     progress=False, say=lambda _: None, **LEARNED_DEMO)
     return run_demo(cfg)
 
 
@@ -59,6 +70,13 @@ def by_name(rows: list[dict]) -> dict[str, dict]:
 def demo_rows(demo: dict) -> dict[str, dict]:
     """The image probes of the demo's store, by row name (fitted once for the tests that read them)."""
     return by_name(probe_store(Path(demo["benchmark"]), demo["store"], demo["encoder_key"], texts=False))
+
+
+@pytest.fixture(scope="module")
+def learned_rows(learned_demo: dict) -> dict[str, dict]:
+    """The image probes of the learned demo's store, by row name."""
+    return by_name(probe_store(Path(learned_demo["benchmark"]), learned_demo["store"], learned_demo["encoder_key"],
+                               texts=False))
 
 
 @ON_THE_DEMOS_WORKER
@@ -73,14 +91,15 @@ def test_the_probe_of_a_demo_store_splits_the_one_sided_part_by_the_views_that_s
 
 @pytest.mark.long
 @ON_THE_DEMOS_WORKER
-def test_a_warmed_up_stand_in_sees_the_one_sided_part_better_from_the_views_that_show_it(demo_rows: dict) -> None:
+def test_a_warmed_up_stand_in_sees_the_one_sided_part_better_from_the_views_that_show_it(learned_rows: dict) -> None:
     """The paper's view context needs a part that some views show and others hide: on a real scaled-down demo (synth,
     render, warm-up, extract), the probe reads the one-sided part from the views that face it well above what it reads
-    from the view that hides it, which stays near chance."""
-    rows = demo_rows
+    from the view that hides it, which stays near chance. Marked long: `make test` leaves it out (its gap varies
+    with the CPU, LEARNED_DEMO), `make test-long` runs it."""
+    rows = learned_rows
     shown, hidden = rows[SHOWN], rows[HIDDEN]
     table = format_probes(list(rows.values()))
-    assert shown["accuracy"] >= hidden["accuracy"] + 0.12, table
+    assert shown["accuracy"] >= hidden["accuracy"] + 0.08, table
     assert shown["accuracy"] >= shown["majority"] + 0.15, table  # learned, not the train split's most common class
     assert hidden["accuracy"] <= 0.65, table
 
@@ -220,7 +239,7 @@ def test_the_stand_in_encoder_says_what_it_is_and_its_checkpoint_holds_only_the_
     attrs = FeatureStore(demo["store"]).group(demo["encoder_key"]).attrs
     record = attrs["encoder_training"]
     assert record["stand_in"] is True and "not CLIP" in record["note"]
-    assert record["steps"] == 1000 and record["seed"] == 0
+    assert record["steps"] == 3 and record["seed"] == 0
     assert record["device"] == str(resolve_device("auto"))  # the demo's --device, made concrete
     assert any("auxiliary heads" in o for o in record["objectives"])
     assert record == demo["encoder_training"]
