@@ -32,10 +32,10 @@ from snare_features.store import FeatureStore
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 ON_THE_DEMOS_WORKER = pytest.mark.xdist_group("probe_demo")  # with --dist loadgroup: one worker, one demo
 # The long test's demo: 160 objects and a corpus of 160 at 64 px (the demo's model with image_size 64), 1,000 warm-up
-# steps, about 5 minutes on one thread. What it learns varies from draw to draw and from CPU to CPU (their floating
-# point differs, so the trajectory does): the showing views read 11.5-23.1 points above the hiding one over seven
-# draws (docs/demo.md), 64.6-76.2 % against a majority class of 44.9. Bigger settings tried were no steadier: 480
-# objects (probe's majority 63.9, showing views 65-69), 96 px and 1,500 steps (gaps 8.8 and 16.3).
+# steps, about 5 minutes on one thread. What it learns varies with the warm-up's seed and the CPU (floating point
+# differs, so the trajectory does): the showing views read 18.3-23.1 points above the hiding one in five draws
+# here, 13.6 with warm-up seed 1, 11.5 on CI's CPU; 64.6-76.2 % against a majority class of 44.9 (docs/demo.md).
+# Bigger settings were no steadier: 480 objects (majority 63.9, showing views 65-69), 96 px and 1,500 steps.
 LEARNED_DEMO = {"objects": 160, "render_size": 64, "warmup_steps": 1000, "pretrain_objects": 160}
 
 
