@@ -14,8 +14,11 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 # uv installs the pinned set in parallel: 29 s here against about 150 s for pip (2026-12-23); pip stays the fallback
-# where uv cannot be had or cannot install (the lock is the same either way)
-if .venv/bin/python -m pip install -q uv && .venv/bin/uv pip install -q --python .venv/bin/python -r requirements.lock
+# where uv cannot be had or cannot install (the lock is the same either way). --compile-bytecode, as pip does by
+# default: where PYTHONDONTWRITEBYTECODE is set (this machine, CI) Python never caches what it compiles, and every
+# process then compiled torch's 2,352 modules again: `import torch, open_clip` took 14-16 s instead of 6-7
+if .venv/bin/python -m pip install -q uv \
+  && .venv/bin/uv pip install -q --compile-bytecode --python .venv/bin/python -r requirements.lock
 then :
 else
   echo "uv unavailable or failed: installing with pip"
