@@ -320,3 +320,24 @@ def test_the_warm_up_teaches_the_count_only_from_the_views_that_show_it(demo: di
     assert choices == {0: [k for k, shown in enumerate(bed) if shown], 2: list(range(8))}
     assert demo["encoder_training"]["count_where_visible"] is True
     assert any("views that show it" in o for o in demo["encoder_training"]["objectives"])
+
+
+def test_the_same_warm_up_gives_the_same_encoder_whatever_torchs_global_generator_holds(tmp_path: Path) -> None:
+    """The encoder's record names the warm-up's seed, so the same settings must give the same weights: torch seeds
+    its global generator at random in every process, and the auxiliary heads were once drawn from it before the
+    warm-up seeded it (the same default demo run twice then read taller 91.3 and 80.4)."""
+    from conftest import make_screenshots
+
+    from snare_features.producers.synth import synthesize
+    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
+
+    bench = tmp_path / "bench"
+    synthesize(bench, n_objects=24, render=False, progress=False)  # the folds and ground truth; views from PIL
+    make_screenshots(bench / "screenshots", json.loads((bench / "objects.json").read_text()))
+    weights = []
+    for run in range(2):
+        torch.seed()  # what a new process starts with: a random state
+        cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
+                           tmp_path / f"w{run}.pt", steps=2, truth=(bench / "objects.json",))
+        weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
+    assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []

@@ -41,7 +41,7 @@ from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, 
 
 RECIPE = ("stand-in v6: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
-          "(x0.3), the count taught from the views that show it")
+          "(x0.3), the count taught from the views that show it; the heads drawn from the warm-up's seed")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
@@ -254,6 +254,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     records = load_truth(cfg.truth) if cfg.truth else {}
     count_views = count_view_choices(kinds, targets, records, cfg) if cfg.count_where_visible else {}
     use_heads = bool(cfg.truth) and cfg.aux_weight > 0
+    # seeded before the heads are drawn: torch seeds its global generator at random in every process
+    torch.manual_seed(cfg.seed + RANDOM_INIT_SEED)
     truth, heads = {}, torch.nn.ModuleDict()
     if use_heads:
         truth, sizes = head_targets(objects, records, cfg.views, cfg.count_where_visible, cfg.side_where_seen)
@@ -268,7 +270,6 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed + RANDOM_INIT_SEED)
     bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
     for _ in bar:
         check_interrupt()
