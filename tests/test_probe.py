@@ -325,7 +325,7 @@ def test_the_warm_up_teaches_the_count_only_from_the_views_that_show_it(demo: di
 def test_the_same_warm_up_gives_the_same_encoder_whatever_torchs_global_generator_holds(tmp_path: Path) -> None:
     """The encoder's record names the warm-up's seed, so the same settings must give the same weights: torch seeds
     its global generator at random in every process, and the auxiliary heads were once drawn from it before the
-    warm-up seeded it (the same default demo run twice then read taller 91.3 and 80.4)."""
+    warm-up seeded it, so two runs of the same settings trained two encoders."""
     from conftest import make_screenshots
 
     from snare_features.producers.synth import synthesize
