@@ -76,6 +76,16 @@ def make_screenshots(root: Path, object_ids: Iterable[str], size: int = 32, view
     return root
 
 
+def unrendered_benchmark(root: Path, n_objects: int = 24) -> Path:
+    """A synthetic benchmark's folds and ground truth, its views drawn with PIL by `make_screenshots` instead of
+    rendered (no renderer needed): what a warm-up reads, in seconds."""
+    from snare_features.producers.synth import synthesize
+
+    synthesize(root, n_objects=n_objects, render=False, progress=False)
+    make_screenshots(root / "screenshots", json.loads((root / "objects.json").read_text()))
+    return root
+
+
 # -- image files written byte by byte (Pillow cannot save 16-bit RGB, RGBA or LA PNGs) ---------------------------
 # PNG colour types (IHDR): channels per pixel.
 GREY, RGB, GREY_ALPHA, RGBA = 0, 2, 4, 6

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import make_screenshots, tiny_spec
+from conftest import tiny_spec, unrendered_benchmark
 
 from magic_model.config import TrainConfig
 from magic_model.data import open_split
@@ -64,12 +64,9 @@ def test_the_stand_ins_warm_up_runs_on_cuda_and_saves_weights_the_cpu_loads(tmp_
     """The demo passes its --device to the warm-up (80 % of the demo on a 2-core CPU): on a GPU its steps run there
     and the checkpoint is an ordinary CPU state_dict, without the heads; the record says where it ran."""
     from magic_model.demo import DEMO_CONFIG
-    from snare_features.producers.synth import synthesize
     from snare_features.producers.warmup import WarmupConfig, contrastive_warmup, warmup_record
 
-    bench = tmp_path / "bench"
-    synthesize(bench, n_objects=24, render=False, progress=False)  # the folds and ground truth; views from PIL:
-    make_screenshots(bench / "screenshots", json.loads((bench / "objects.json").read_text()))  # no renderer needed
+    bench = unrendered_benchmark(tmp_path / "bench")
     cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
                        tmp_path / "w.pt", steps=3, truth=(bench / "objects.json",), device="cuda")
     weights = torch.load(contrastive_warmup(cfg, progress=False), weights_only=True)

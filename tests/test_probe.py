@@ -326,14 +326,11 @@ def test_the_same_warm_up_gives_the_same_encoder_whatever_torchs_global_generato
     """The encoder's record names the warm-up's seed, so the same settings must give the same weights: torch seeds
     its global generator at random in every process, and the auxiliary heads were once drawn from it before the
     warm-up seeded it, so two runs of the same settings trained two encoders."""
-    from conftest import make_screenshots
+    from conftest import unrendered_benchmark
 
-    from snare_features.producers.synth import synthesize
     from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
 
-    bench = tmp_path / "bench"
-    synthesize(bench, n_objects=24, render=False, progress=False)  # the folds and ground truth; views from PIL
-    make_screenshots(bench / "screenshots", json.loads((bench / "objects.json").read_text()))
+    bench = unrendered_benchmark(tmp_path / "bench")
     weights = []
     for run in range(2):
         torch.seed()  # what a new process starts with: a random state
