@@ -338,3 +338,24 @@ def test_the_same_warm_up_gives_the_same_encoder_whatever_torchs_global_generato
                            tmp_path / f"w{run}.pt", steps=2, truth=(bench / "objects.json",))
         weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
     assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []
+
+
+def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_other(tmp_path: Path) -> None:
+    """The warm-up steps its batch in two shares on two replicas (producers/replicas.py): with two torch threads
+    they run in two threads of one torch thread each, with one torch thread one after the other. The math is the
+    same, and so are the kernels (one thread each), so the weights are too."""
+    from conftest import unrendered_benchmark
+
+    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
+
+    bench = unrendered_benchmark(tmp_path / "bench")
+    weights = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
+                           tmp_path / f"w{threads}.pt", steps=3, truth=(bench / "objects.json",))
+        weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
+        assert torch.get_num_threads() == threads  # the replicas' threads gave back what they took
+    torch.set_num_threads(1)
+    assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []
+    assert any(n.endswith("running_mean") for n in weights[0])  # the averaged statistics are compared too

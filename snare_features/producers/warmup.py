@@ -36,12 +36,14 @@ from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
+from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
 RECIPE = ("stand-in v6: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
-          "(x0.3), the count taught from the views that show it; the heads drawn from the warm-up's seed")
+          "(x0.3), the count taught from the views that show it; the heads drawn from the warm-up's seed; "
+          "the batch in two shares on two replicas, BatchNorm per share")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
@@ -89,6 +91,10 @@ class WarmupConfig:
     # step's batch moves to the device; the weights are saved from the CPU. The demo passes its --device, so on a
     # GPU machine its warm-up (80 % of the demo on a 2-core CPU) runs on the GPU
     device: str = "cpu"
+    # the batch's descriptions in this many shares, each (its views and texts) on its own replica of the model, so
+    # each share has its own BatchNorm statistics (producers/replicas.py). On a CPU the shares run in threads of one
+    # torch thread each: the step took 1.35x less than one replica on two torch threads (2 cores, quiet)
+    replicas: int = 2
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -118,6 +124,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
             "count_where_visible": cfg.count_where_visible, "side_where_seen": cfg.side_where_seen,
+            "replicas": cfg.replicas,
             "device": str(resolve_device(cfg.device)),
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
@@ -219,6 +226,13 @@ def count_view_choices(kinds: list[str | None], targets: list[tuple[Path, str]],
     return out
 
 
+def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A share of a warm-up step on its replica: its views' raw image embeddings, its descriptions' normalised
+    text embeddings."""
+    return model.encode_image(views.contiguous(memory_format=torch.channels_last)), \
+        model.encode_text(tokens, normalize=True)
+
+
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     """Train the stand-in encoder (see the module docstring) and save its open_clip state_dict; returns the file."""
     import open_clip
@@ -270,46 +284,56 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     rng = np.random.default_rng(cfg.seed)
-    bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
-    for _ in bar:
-        check_interrupt()
-        pick_np = rng.choice(len(texts), size=min(cfg.batch_size, len(texts)), replace=False)
-        view_np = rng.integers(0, len(cfg.views), size=len(pick_np))
-        matched = view_matched[pick_np]
-        view_np[matched] = rng.choice(showing, size=int(matched.sum())) if matched.any() else view_np[matched]
-        for j, text in enumerate(pick_np):  # a count's description with a view that shows the count
-            if text in count_views:
-                view_np[j] = rng.choice(count_views[text])
-        pick, view = torch.from_numpy(pick_np), torch.from_numpy(view_np)
-        rows = torch.cat([target_rows[pick], distractor_rows[pick]])
-        views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
-        batch = images[rows, views]
-        batch = augment_views(batch, rng) if cfg.augment else batch
-        raw = model.encode_image(batch.to(device).contiguous(memory_format=torch.channels_last))
-        image_features = torch.nn.functional.normalize(raw, dim=-1)
-        text_features = model.encode_text(tokens[pick].to(device), normalize=True)
-        scale = model.logit_scale.exp()
-        target, distractor = image_features.chunk(2)
-        loss = loss_fn(target, text_features, scale)
-        if cfg.pair_weight:  # hard negatives: which of the two objects of its pair the description names
-            logits = scale * torch.stack([(target * text_features).sum(-1), (distractor * text_features).sum(-1)], 1)
-            first = torch.zeros(len(pick), dtype=torch.long, device=device)  # the target is the first of the two
-            loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, first)
-        if use_heads:  # the step's targets are gathered on the host: which heads have one is known without a GPU sync
-            now = {h: t[rows, views] for h, t in truth.items()}
-            aux = [torch.nn.functional.cross_entropy(heads[h](raw), now[h].to(device), ignore_index=IGNORE)
-                   for h in HEADS if (now[h] != IGNORE).any()]
-            if COUNT_VALUE in now and (known_now := now[COUNT_VALUE] != IGNORE).any():
-                value = (now[COUNT_VALUE][known_now].float() - count_mean) / count_std
-                known_rows = known_now.nonzero().squeeze(1).to(device)  # an index, not a mask: no sync on a GPU
-                aux.append(cfg.count_weight * torch.nn.functional.mse_loss(
-                    heads[COUNT_VALUE](raw[known_rows]).squeeze(-1), value.to(device)))
-            loss = loss + cfg.aux_weight * torch.stack(aux).mean()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        schedule.step()
-        bar.set_postfix(loss=f"{loss.item():.3f}")
+    batch_size = min(cfg.batch_size, len(texts))
+    shares = [torch.from_numpy(s) for s in np.array_split(np.arange(batch_size), min(cfg.replicas, batch_size))]
+    # a share's views: its descriptions' targets, then their distractors; `unshare` puts all shares' back in order
+    share_rows = [torch.cat([s, s + batch_size]) for s in shares]
+    unshare = torch.cat(share_rows).argsort()
+    with Replicas(model, len(shares), threads=device.type == "cpu") as replicas:
+        bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
+        for _ in bar:
+            check_interrupt()
+            pick_np = rng.choice(len(texts), size=batch_size, replace=False)
+            view_np = rng.integers(0, len(cfg.views), size=len(pick_np))
+            matched = view_matched[pick_np]
+            view_np[matched] = rng.choice(showing, size=int(matched.sum())) if matched.any() else view_np[matched]
+            for j, text in enumerate(pick_np):  # a count's description with a view that shows the count
+                if text in count_views:
+                    view_np[j] = rng.choice(count_views[text])
+            pick, view = torch.from_numpy(pick_np), torch.from_numpy(view_np)
+            rows = torch.cat([target_rows[pick], distractor_rows[pick]])
+            views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
+            batch = images[rows, views]
+            batch = augment_views(batch, rng) if cfg.augment else batch
+            outputs = replicas.forward(encode_share, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
+                                                      for k, share in enumerate(shares)])
+            raw = torch.cat([image for image, _ in outputs])[unshare.to(device)]
+            image_features = torch.nn.functional.normalize(raw, dim=-1)
+            text_features = torch.cat([text for _, text in outputs])
+            scale = model.logit_scale.exp()
+            target, distractor = image_features.chunk(2)
+            loss = loss_fn(target, text_features, scale)
+            if cfg.pair_weight:  # hard negatives: which of the two objects of its pair the description names
+                logits = scale * torch.stack([(target * text_features).sum(-1),
+                                              (distractor * text_features).sum(-1)], 1)
+                first = torch.zeros(len(pick), dtype=torch.long, device=device)  # the target is the first of the two
+                loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, first)
+            if use_heads:  # the targets are gathered on the host: which heads have one is known without a GPU sync
+                now = {h: t[rows, views] for h, t in truth.items()}
+                aux = [torch.nn.functional.cross_entropy(heads[h](raw), now[h].to(device), ignore_index=IGNORE)
+                       for h in HEADS if (now[h] != IGNORE).any()]
+                if COUNT_VALUE in now and (known_now := now[COUNT_VALUE] != IGNORE).any():
+                    value = (now[COUNT_VALUE][known_now].float() - count_mean) / count_std
+                    known_rows = known_now.nonzero().squeeze(1).to(device)  # an index, not a mask: no sync on a GPU
+                    aux.append(cfg.count_weight * torch.nn.functional.mse_loss(
+                        heads[COUNT_VALUE](raw[known_rows]).squeeze(-1), value.to(device)))
+                loss = loss + cfg.aux_weight * torch.stack(aux).mean()
+            optimizer.zero_grad(set_to_none=True)
+            replicas.backward(loss)
+            optimizer.step()
+            replicas.sync()
+            schedule.step()
+            bar.set_postfix(loss=f"{loss.item():.3f}")
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     model = model.cpu().to(memory_format=torch.contiguous_format)  # an ordinary checkpoint, whatever loads it
     atomic_write(cfg.out, lambda tmp: torch.save(model.state_dict(), tmp))  # the heads are not part of it
