@@ -34,9 +34,10 @@ class DemoConfig:
     model: str = str(DEMO_CONFIG)  # open_clip name or config JSON
     pretrained: str | None = None  # real weights: skip the warm-up
     # contrastive warm-up steps (only without real weights); 400 left test at chance. The encoder sees the renders'
-    # 96 px (64 before): exact count held out 65-66 against 54-60 at 64 px, at 1,800 and 2,500 steps; a 96-px step
-    # costs 1.43x, so 2,200 keeps the warm-up near its 64-px time (measured 2026-12-22, docs/demo.md)
-    warmup_steps: int = 2200
+    # 96 px (64 before): exact count held out 65-66 against 54-60 at 64 px, at 1,800 and 2,500 steps (2026-12-22).
+    # 2,000 with the ResNet of width 12 on two replicas: 1,500 at width 16 fitted 10 minutes but lost the one-sided
+    # part from the views that show it (70.5 against 81.9 at 2,200), width 12 steps 1.3x faster (docs/demo.md)
+    warmup_steps: int = 2000
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged
     # over views by +19.8, +11.2 and -3.1 points, taller by -13.0, -2.4 and 0 (docs/demo.md, 2026-12-23)

@@ -1,6 +1,6 @@
 """Data parallelism inside one process: replicas of a model, each on its share of a batch, in threads on a CPU.
 
-Why: the demo encoder's image tower (a ResNet of width 16 at 96 px) runs convolutions too short for torch's
+Why: the demo encoder's image tower (a ResNet of width 12-16 at 96 px) runs convolutions too short for torch's
 intra-op threads, which gained 1.2x from the second core of a 2-core machine, where two replicas of one thread
 each, on half of the batch each, gained about 1.35x on the warm-up step (``benchmarks/warmup_replicas.py``).
 
