@@ -2,7 +2,7 @@
 
 Why: the demo encoder's image tower (a ResNet of width 12-16 at 96 px) runs convolutions too short for torch's
 intra-op threads, which gained 1.2x from the second core of a 2-core machine, where two replicas of one thread
-each, on half of the batch each, gained about 1.35x on the warm-up step (``benchmarks/warmup_replicas.py``).
+each, on half of the batch each, gained 1.16-1.26x on the warm-up step (``benchmarks/warmup_replicas.py``).
 
 The math does not depend on how the shares run: each replica's BatchNorm normalises its own share (ghost
 batches), the loss is computed on all shares' outputs together, each replica back-propagates its share, the

@@ -40,7 +40,7 @@ from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v6: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
+RECIPE = ("stand-in v7: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
           "(x0.3), the count taught from the views that show it; the heads drawn from the warm-up's seed; "
           "the batch in two shares on two replicas, BatchNorm per share")
@@ -93,7 +93,7 @@ class WarmupConfig:
     device: str = "cpu"
     # the batch's descriptions in this many shares, each (its views and texts) on its own replica of the model, so
     # each share has its own BatchNorm statistics (producers/replicas.py). On a CPU the shares run in threads of one
-    # torch thread each: the step took 1.35x less than one replica on two torch threads (2 cores, quiet)
+    # torch thread each: a step 1.16-1.26x faster than one replica on two torch threads (2 cores, paired)
     replicas: int = 2
 
 
