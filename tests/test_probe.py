@@ -349,13 +349,16 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
     from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
 
     bench = unrendered_benchmark(tmp_path / "bench")
-    weights = []
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
-                           tmp_path / f"w{threads}.pt", steps=3, truth=(bench / "objects.json",))
-        weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
-        assert torch.get_num_threads() == threads  # the replicas' threads gave back what they took
-    torch.set_num_threads(1)
+    weights, after = [], []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
+                               tmp_path / f"w{threads}.pt", steps=3, truth=(bench / "objects.json",))
+            weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
+            after.append(torch.get_num_threads())
+    finally:
+        torch.set_num_threads(1)  # the module's (one_torch_thread)
+    assert after == [1, 2]  # the replicas' threads gave back what they took
     assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []
     assert any(n.endswith("running_mean") for n in weights[0])  # the averaged statistics are compared too
