@@ -39,7 +39,7 @@ def main() -> None:
 
     from snare_features.encoders import EncoderSpec, load_encoder
     from snare_features.producers.replicas import Replicas
-    from snare_features.producers.warmup import augment_views, encode_share
+    from snare_features.producers.warmup import augment_views, encode_share, share_layout
 
     torch.set_num_threads(args.threads)
     encoder = load_encoder(EncoderSpec(model=str(ROOT / "snare_features/configs/demo-clip.json"), pretrained="none",
@@ -55,9 +55,7 @@ def main() -> None:
 
     def block(n: int) -> float:
         model, optimizer = setups[n]
-        shares = [torch.from_numpy(s) for s in np.array_split(np.arange(batch), n)]
-        rows = [torch.cat([s, s + batch]) for s in shares]
-        unshare = torch.cat(rows).argsort()
+        shares, rows, unshare = share_layout(batch, n)
         with Replicas(model, n, threads=True) as replicas:
             start = time.perf_counter()
             for _ in range(args.steps):

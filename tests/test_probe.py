@@ -322,21 +322,26 @@ def test_the_warm_up_teaches_the_count_only_from_the_views_that_show_it(demo: di
     assert any("views that show it" in o for o in demo["encoder_training"]["objectives"])
 
 
+def short_warmup(bench: Path, out: Path, steps: int) -> dict[str, torch.Tensor]:
+    """The demo's warm-up for a few steps on an unrendered benchmark's train split; the saved weights."""
+    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
+
+    cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),), out,
+                       steps=steps, truth=(bench / "objects.json",))
+    return torch.load(contrastive_warmup(cfg, progress=False), weights_only=True)
+
+
 def test_the_same_warm_up_gives_the_same_encoder_whatever_torchs_global_generator_holds(tmp_path: Path) -> None:
     """The encoder's record names the warm-up's seed, so the same settings must give the same weights: torch seeds
     its global generator at random in every process, and the auxiliary heads were once drawn from it before the
     warm-up seeded it, so two runs of the same settings trained two encoders."""
     from conftest import unrendered_benchmark
 
-    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
-
     bench = unrendered_benchmark(tmp_path / "bench")
     weights = []
     for run in range(2):
         torch.seed()  # what a new process starts with: a random state
-        cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
-                           tmp_path / f"w{run}.pt", steps=2, truth=(bench / "objects.json",))
-        weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
+        weights.append(short_warmup(bench, tmp_path / f"w{run}.pt", steps=2))
     assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []
 
 
@@ -346,16 +351,12 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
     same, and so are the kernels (one thread each), so the weights are too."""
     from conftest import unrendered_benchmark
 
-    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
-
     bench = unrendered_benchmark(tmp_path / "bench")
     weights, after = [], []
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),),
-                               tmp_path / f"w{threads}.pt", steps=3, truth=(bench / "objects.json",))
-            weights.append(torch.load(contrastive_warmup(cfg, progress=False), weights_only=True))
+            weights.append(short_warmup(bench, tmp_path / f"w{threads}.pt", steps=3))
             after.append(torch.get_num_threads())
     finally:
         torch.set_num_threads(1)  # the module's (one_torch_thread)

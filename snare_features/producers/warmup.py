@@ -226,6 +226,15 @@ def count_view_choices(kinds: list[str | None], targets: list[tuple[Path, str]],
     return out
 
 
+def share_layout(batch_size: int, replicas: int) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+    """How a step's batch splits over the replicas: each share's description positions, the rows of its views in
+    the batch (its descriptions' targets, then their distractors: the batch holds all targets, then all
+    distractors), and the permutation that puts the shares' concatenated views back in the batch's order."""
+    shares = [torch.from_numpy(s) for s in np.array_split(np.arange(batch_size), min(replicas, batch_size))]
+    share_rows = [torch.cat([s, s + batch_size]) for s in shares]
+    return shares, share_rows, torch.cat(share_rows).argsort()
+
+
 def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """A share of a warm-up step on its replica: its views' raw image embeddings, its descriptions' normalised
     text embeddings."""
@@ -285,10 +294,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     rng = np.random.default_rng(cfg.seed)
     batch_size = min(cfg.batch_size, len(texts))
-    shares = [torch.from_numpy(s) for s in np.array_split(np.arange(batch_size), min(cfg.replicas, batch_size))]
-    # a share's views: its descriptions' targets, then their distractors; `unshare` puts all shares' back in order
-    share_rows = [torch.cat([s, s + batch_size]) for s in shares]
-    unshare = torch.cat(share_rows).argsort()
+    shares, share_rows, unshare = share_layout(batch_size, cfg.replicas)
+    unshare = unshare.to(device)
     with Replicas(model, len(shares), threads=device.type == "cpu") as replicas:
         bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
         for _ in bar:
@@ -307,7 +314,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             batch = augment_views(batch, rng) if cfg.augment else batch
             outputs = replicas.forward(encode_share, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
                                                       for k, share in enumerate(shares)])
-            raw = torch.cat([image for image, _ in outputs])[unshare.to(device)]
+            raw = torch.cat([image for image, _ in outputs])[unshare]
             image_features = torch.nn.functional.normalize(raw, dim=-1)
             text_features = torch.cat([text for _, text in outputs])
             scale = model.logit_scale.exp()
