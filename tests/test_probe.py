@@ -363,3 +363,27 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
     assert after == [1, 2]  # the replicas' threads gave back what they took
     assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []
     assert any(n.endswith("running_mean") for n in weights[0])  # the averaged statistics are compared too
+
+
+def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_parts_head() -> None:
+    """Kind weights make a description's chance of being drawn proportional to its kind's weight (the others 1);
+    a non-positive weight is refused; both options are in the encoder's record, and off by default."""
+    from snare_features.errors import BadInputError
+    from snare_features.producers.warmup import WarmupConfig, draw_weights, objectives, warmup_record
+
+    kinds = ["side", "colour", None, "side", "sticker"]
+    p = draw_weights(kinds, (("side", 3.0), ("sticker", 2.0)))
+    assert p is not None and np.allclose(p, np.array([3, 1, 1, 3, 2]) / 10)
+    assert draw_weights(kinds, ()) is None
+    with pytest.raises(BadInputError, match="positive"):
+        draw_weights(kinds, (("side", 0.0),))
+    rng = np.random.default_rng(0)
+    drawn = np.concatenate([rng.choice(len(kinds), size=2, replace=False, p=p) for _ in range(2000)])
+    assert (drawn == 0).mean() > (drawn == 1).mean() * 1.5  # without replacement: more often, not exactly 3x
+    on = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_head_weight=3.0,
+                      kind_weights=(("side", 2.0),))
+    assert any("visibility head x3.0" in o for o in objectives(on))
+    assert any("side x2.0" in o for o in objectives(on))
+    assert warmup_record(on)["kind_weights"] == [["side", 2.0]] and warmup_record(on)["side_head_weight"] == 3.0
+    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
+    assert not any("visibility head x" in o or "drawn by kind" in o for o in objectives(plain))

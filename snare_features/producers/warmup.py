@@ -87,6 +87,11 @@ class WarmupConfig:
     # the one-sided part's visibility head learns "seen" from every view its category shows it from
     # (``SIDE_SEEN_IN``: the profile views 6 and 10 too, for most), not only from the views 7-9 every category shares
     side_where_seen: bool = False
+    # the one-sided part's visibility head's loss times this within the heads' mean (1: as every head)
+    side_head_weight: float = 1.0
+    # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
+    # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
+    kind_weights: tuple[tuple[str, float], ...] = ()
     # auto | cpu | cuda[:N] (parsed as everywhere, snare_features.devices). The views stay in host memory and a
     # step's batch moves to the device; the weights are saved from the CPU. The demo passes its --device, so on a
     # GPU machine its warm-up (80 % of the demo on a 2-core CPU) runs on the GPU
@@ -114,6 +119,10 @@ def objectives(cfg: WarmupConfig) -> list[str]:
                    "descriptions paired with such a view")
     if cfg.truth and cfg.aux_weight and cfg.side_where_seen:
         out.append("the one-sided part's visibility taught from every view its category shows it from")
+    if cfg.truth and cfg.aux_weight and cfg.side_head_weight != 1.0:
+        out.append(f"the one-sided part's visibility head x{cfg.side_head_weight} within the heads' mean")
+    if cfg.kind_weights:
+        out.append("descriptions drawn by kind: " + ", ".join(f"{k} x{w}" for k, w in cfg.kind_weights))
     return out
 
 
@@ -124,6 +133,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
             "count_where_visible": cfg.count_where_visible, "side_where_seen": cfg.side_where_seen,
+            "side_head_weight": cfg.side_head_weight, "kind_weights": [list(kw) for kw in cfg.kind_weights],
             "replicas": cfg.replicas,
             "device": str(resolve_device(cfg.device)),
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
@@ -226,6 +236,17 @@ def count_view_choices(kinds: list[str | None], targets: list[tuple[Path, str]],
     return out
 
 
+def draw_weights(kinds: list[str | None], kind_weights: tuple[tuple[str, float], ...]) -> np.ndarray | None:
+    """Each description's probability of being drawn, from its kind's weight (1 for the others); None: uniform."""
+    if not kind_weights:
+        return None
+    weight = dict(kind_weights)
+    if any(not w > 0 for w in weight.values()):
+        raise BadInputError(f"kind weights must be positive: {dict(kind_weights)}")
+    p = np.array([weight.get(k, 1.0) if k is not None else 1.0 for k in kinds])
+    return p / p.sum()
+
+
 def share_layout(batch_size: int, replicas: int) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
     """How a step's batch splits over the replicas: each share's description positions, the rows of its views in
     the batch (its descriptions' targets, then their distractors: the batch holds all targets, then all
@@ -288,19 +309,21 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()}).to(device)
+    head_weight = {h: cfg.side_head_weight if h == "side_visible" else 1.0 for h in HEADS}
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     rng = np.random.default_rng(cfg.seed)
     batch_size = min(cfg.batch_size, len(texts))
+    draw = draw_weights(kinds, cfg.kind_weights)
     shares, share_rows, unshare = share_layout(batch_size, cfg.replicas)
     unshare = unshare.to(device)
     with Replicas(model, len(shares), threads=device.type == "cpu") as replicas:
         bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
         for _ in bar:
             check_interrupt()
-            pick_np = rng.choice(len(texts), size=batch_size, replace=False)
+            pick_np = rng.choice(len(texts), size=batch_size, replace=False, p=draw)
             view_np = rng.integers(0, len(cfg.views), size=len(pick_np))
             matched = view_matched[pick_np]
             view_np[matched] = rng.choice(showing, size=int(matched.sum())) if matched.any() else view_np[matched]
@@ -327,7 +350,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                 loss = loss + cfg.pair_weight * torch.nn.functional.cross_entropy(logits, first)
             if use_heads:  # the targets are gathered on the host: which heads have one is known without a GPU sync
                 now = {h: t[rows, views] for h, t in truth.items()}
-                aux = [torch.nn.functional.cross_entropy(heads[h](raw), now[h].to(device), ignore_index=IGNORE)
+                aux = [head_weight[h] * torch.nn.functional.cross_entropy(heads[h](raw), now[h].to(device),
+                                                                          ignore_index=IGNORE)
                        for h in HEADS if (now[h] != IGNORE).any()]
                 if COUNT_VALUE in now and (known_now := now[COUNT_VALUE] != IGNORE).any():
                     value = (now[COUNT_VALUE][known_now].float() - count_mean) / count_std
