@@ -367,7 +367,8 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
 
 def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_parts_head() -> None:
     """Kind weights make a description's chance of being drawn proportional to its kind's weight (the others 1);
-    a non-positive weight is refused; both options are in the encoder's record, and off by default."""
+    a non-positive weight is refused; both options are in the encoder's record. Kinds are drawn uniformly by default,
+    and the one-sided part's visibility head weighs 3 (stand-in v8)."""
     from snare_features.errors import BadInputError
     from snare_features.producers.warmup import WarmupConfig, draw_weights, objectives, warmup_record
 
@@ -385,5 +386,7 @@ def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_pa
     assert any("visibility head x3.0" in o for o in objectives(on))
     assert any("side x2.0" in o for o in objectives(on))
     assert warmup_record(on)["kind_weights"] == [["side", 2.0]] and warmup_record(on)["side_head_weight"] == 3.0
-    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
+    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_head_weight=1.0)
     assert not any("visibility head x" in o or "drawn by kind" in o for o in objectives(plain))
+    default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
+    assert default.side_head_weight == 3.0 and not default.kind_weights  # stand-in v8 (docs/demo.md: measured)

@@ -40,10 +40,10 @@ from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v7: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
+RECIPE = ("stand-in v8: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
-          "(x0.3), the count taught from the views that show it; the heads drawn from the warm-up's seed; "
-          "the batch in two shares on two replicas, BatchNorm per share")
+          "(x0.3), the count taught from the views that show it, the one-sided part's visibility head x3; the "
+          "heads drawn from the warm-up's seed; the batch in two shares on two replicas, BatchNorm per share")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
@@ -87,8 +87,11 @@ class WarmupConfig:
     # the one-sided part's visibility head learns "seen" from every view its category shows it from
     # (``SIDE_SEEN_IN``: the profile views 6 and 10 too, for most), not only from the views 7-9 every category shares
     side_where_seen: bool = False
-    # the one-sided part's visibility head's loss times this within the heads' mean (1: as every head)
-    side_head_weight: float = 1.0
+    # the one-sided part's visibility head's loss times this within the heads' mean (1: as every head). At 3, on the
+    # default demo, seeds 0-2 paired with 1 (probe, held out): the views that show the part 87.5 / 78.9 / 84.4
+    # against 81.9 / 72.1 / 76.9, views averaged 83.3 / 76.5 / 80.6 against 70.8 / 66.3 / 79.6, the other rows
+    # within 4 points; 14 of the 21 thresholds met against 12 (docs/demo.md, 2026-12-24)
+    side_head_weight: float = 3.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
     kind_weights: tuple[tuple[str, float], ...] = ()
