@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -322,12 +323,13 @@ def test_the_warm_up_teaches_the_count_only_from_the_views_that_show_it(demo: di
     assert any("views that show it" in o for o in demo["encoder_training"]["objectives"])
 
 
-def short_warmup(bench: Path, out: Path, steps: int) -> dict[str, torch.Tensor]:
-    """The demo's warm-up for a few steps on an unrendered benchmark's train split; the saved weights."""
+def short_warmup(bench: Path, out: Path, steps: int, **options: Any) -> dict[str, torch.Tensor]:
+    """The demo's warm-up (with ``options`` of WarmupConfig) for a few steps on an unrendered benchmark's train
+    split; the saved weights."""
     from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
 
     cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "train.json"),), out,
-                       steps=steps, truth=(bench / "objects.json",))
+                       steps=steps, truth=(bench / "objects.json",), **options)
     return torch.load(contrastive_warmup(cfg, progress=False), weights_only=True)
 
 
@@ -390,3 +392,19 @@ def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_pa
     assert not any("visibility head x" in o or "drawn by kind" in o for o in objectives(plain))
     default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
     assert default.side_head_weight == 3.0 and not default.kind_weights  # stand-in v8 (docs/demo.md: measured)
+
+
+def test_the_one_sided_parts_head_weight_and_the_kind_weights_reach_the_warm_ups_steps(tmp_path: Path) -> None:
+    """Both options change what the warm-up trains (the same seed otherwise): the head's weight scales its loss,
+    the kinds' weights change which descriptions a step draws."""
+    from conftest import unrendered_benchmark
+
+    bench = unrendered_benchmark(tmp_path / "bench")
+    assert (bench / "folds" / "kinds.json").is_file()  # what the kinds' weights read
+
+    def differ(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+        return any(not torch.equal(a[n], b[n]) for n in a)
+
+    base = short_warmup(bench, tmp_path / "base.pt", steps=2)
+    assert differ(base, short_warmup(bench, tmp_path / "head.pt", steps=2, side_head_weight=1.0))
+    assert differ(base, short_warmup(bench, tmp_path / "kinds.pt", steps=2, kind_weights=(("side", 5.0),)))
