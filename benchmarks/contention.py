@@ -37,37 +37,24 @@ HIGHER_IS_BETTER = {"warmup": False, "train-fp32": True, "train-bf16": True, "ex
 
 # -- the figures, each run in its own process ------------------------------------------------------------------
 def figure_warmup(steps: int = 8) -> float:
-    """One step of the demo encoder's contrastive warm-up (producers/warmup.py: batch 32 descriptions, 64 views)."""
-    import numpy as np
-    import open_clip
+    """One step of the demo encoder's contrastive warm-up as the demo runs it (benchmarks/warmup_step.py: batch 32
+    descriptions, 64 views, on two replicas in threads that split torch's threads, WarmupConfig.replicas)."""
     import torch
 
-    from snare_features.encoders import EncoderSpec, load_encoder
-    from snare_features.producers.warmup import augment_views
+    from snare_features.producers.warmup import WarmupConfig
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from warmup_step import demo_inputs, warmup_steps
 
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "2")))
-    encoder = load_encoder(EncoderSpec(model=str(ROOT / "snare_features/configs/demo-clip.json"), pretrained="none",
-                                       device="cpu"))
-    model = encoder.model.train().to(memory_format=torch.channels_last)  # as the warm-up runs it
-    side = json.loads((ROOT / "snare_features/configs/demo-clip.json").read_text())["vision_cfg"]["image_size"]
-    images = torch.rand(64, 3, side, side)
-    tokens = encoder.tokenizer([f"a small red thing with {i} legs" for i in range(32)])
-    loss_fn, opt = open_clip.ClipLoss(), torch.optim.AdamW(model.parameters(), lr=1e-3, fused=True)
-    rng = np.random.default_rng(0)
-
-    def step() -> None:
-        batch = augment_views(images, rng).contiguous(memory_format=torch.channels_last)
-        image_features, text_features, scale = model(batch, tokens)[:3]
-        loss = loss_fn(image_features.chunk(2)[0], text_features, scale)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    step()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return 1000 * (time.perf_counter() - t0) / steps
+    inputs = demo_inputs()
+    optimizer = torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True)
+    with warmup_steps(inputs, optimizer, WarmupConfig.replicas) as step:
+        step()  # the first step allocates
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        return 1000 * (time.perf_counter() - t0) / steps
 
 
 def figure_train(precision: str, batches: int = 12) -> float:

@@ -4,25 +4,21 @@ machine.
 
     python benchmarks/warmup_replicas.py [--blocks 6] [--steps 8] [--threads 2]
 
-The step is the warm-up's: the demo's model (snare_features/configs/demo-clip.json), 32 descriptions and their 64
-views (target and distractor), augmented, `encode_share` on each share, open_clip's ClipLoss, fused AdamW; the
-auxiliary heads (linear layers on 64-wide embeddings) are left out. Views are noise: a step's cost does not
-depend on what they show. Prints each block and the medians, with the machine's load.
+The step is the warm-up's (benchmarks/warmup_step.py). Prints each block and the medians, with the machine's load.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
@@ -35,46 +31,23 @@ def main() -> None:
     from snare_features import runtime
 
     runtime.quiet_openmp()  # what the console script runs with (OMP_WAIT_POLICY=PASSIVE), before torch loads OpenMP
-    import open_clip
-
-    from snare_features.encoders import EncoderSpec, load_encoder
-    from snare_features.producers.replicas import Replicas
-    from snare_features.producers.warmup import augment_views, encode_share, share_layout
-
     torch.set_num_threads(args.threads)
-    encoder = load_encoder(EncoderSpec(model=str(ROOT / "snare_features/configs/demo-clip.json"), pretrained="none",
-                                       device="cpu"))
-    base = encoder.model.train().to(memory_format=torch.channels_last)
-    side = encoder.model.visual.image_size
-    side = side[0] if isinstance(side, tuple) else side
-    batch = 32
-    images = torch.rand(2 * batch, 3, side, side)
-    tokens = encoder.tokenizer([f"a small red lamp with {i} legs and a knob on its left" for i in range(batch)])
-    loss_fn = open_clip.ClipLoss()
-    rng = np.random.default_rng(0)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from warmup_step import demo_inputs, warmup_steps
 
     def block(n: int) -> float:
-        model, optimizer = setups[n]
-        shares, rows, unshare = share_layout(batch, n)
-        with Replicas(model, n, threads=True) as replicas:
+        inputs, optimizer = setups[n]
+        with warmup_steps(inputs, optimizer, n) as step:
             start = time.perf_counter()
             for _ in range(args.steps):
-                views = augment_views(images, rng)
-                inputs = [(views[r], tokens[s]) for r, s in zip(rows, shares, strict=True)]
-                outputs = replicas.forward(encode_share, inputs)
-                image = torch.nn.functional.normalize(torch.cat([o[0] for o in outputs])[unshare], dim=-1)
-                text = torch.cat([o[1] for o in outputs])
-                loss = loss_fn(image[:batch], text, model.logit_scale.exp())
-                optimizer.zero_grad(set_to_none=True)
-                replicas.backward(loss)
-                optimizer.step()
-                replicas.sync()
+                step()
             return 1000 * (time.perf_counter() - start) / args.steps
 
+    base = demo_inputs()
     setups = {}
     for n in (1, 2):
-        model = copy.deepcopy(base)
-        setups[n] = (model, torch.optim.AdamW(model.parameters(), lr=1e-3, fused=True))
+        inputs = dataclasses.replace(base, model=copy.deepcopy(base.model))
+        setups[n] = (inputs, torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True))
     block(1), block(2)  # first steps allocate
     times: dict[int, list[float]] = {1: [], 2: []}
     print(f"load average before: {os.getloadavg()[0]:.2f}; torch threads {args.threads}")

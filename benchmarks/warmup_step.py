@@ -1,0 +1,67 @@
+"""The demo encoder's warm-up step, as ``contrastive_warmup`` runs it, for the benchmarks that time it
+(``warmup_replicas.py``, ``contention.py``): the demo's model, 32 descriptions and their 64 views (target and
+distractor), augmented, the batch in shares on ``Replicas`` (``encode_share`` on each), open_clip's ClipLoss, fused
+AdamW. The auxiliary heads (linear layers on 64-wide embeddings) are left out. Views are noise: a step's cost does
+not depend on what they show.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCH = 32  # descriptions a step (WarmupConfig.batch_size)
+
+
+@dataclass
+class WarmupInputs:
+    model: torch.nn.Module
+    images: torch.Tensor  # 2 * BATCH views: the targets, then the distractors
+    tokens: torch.Tensor
+    loss_fn: torch.nn.Module
+
+
+def demo_inputs(config: Path = ROOT / "snare_features/configs/demo-clip.json") -> WarmupInputs:
+    """The demo's encoder at random init, in training mode and channels-last (as the warm-up runs it), and a batch."""
+    import open_clip
+
+    from snare_features.encoders import EncoderSpec, load_encoder
+
+    encoder = load_encoder(EncoderSpec(model=str(config), pretrained="none", device="cpu"))
+    model = encoder.model.train().to(memory_format=torch.channels_last)
+    side = model.visual.image_size
+    side = side[0] if isinstance(side, tuple) else side
+    tokens = encoder.tokenizer([f"a small red lamp with {i} legs and a knob on its left" for i in range(BATCH)])
+    return WarmupInputs(model, torch.rand(2 * BATCH, 3, side, side), tokens, open_clip.ClipLoss())
+
+
+@contextmanager
+def warmup_steps(inputs: WarmupInputs, optimizer: torch.optim.Optimizer, replicas: int,
+                 seed: int = 0) -> Iterator[Callable[[], None]]:
+    """A function that runs one step on ``replicas`` replicas (threads on a CPU, torch's threads split among them),
+    valid inside the block."""
+    from snare_features.producers.replicas import Replicas
+    from snare_features.producers.warmup import augment_views, encode_share, share_layout
+
+    shares, rows, unshare = share_layout(BATCH, replicas)
+    rng = np.random.default_rng(seed)
+    with Replicas(inputs.model, replicas, threads=True) as copies:
+        def step() -> None:
+            views = augment_views(inputs.images, rng)
+            outputs = copies.forward(encode_share, [(views[r], inputs.tokens[s])
+                                                    for r, s in zip(rows, shares, strict=True)])
+            image = torch.nn.functional.normalize(torch.cat([o[0] for o in outputs])[unshare], dim=-1)
+            text = torch.cat([o[1] for o in outputs])
+            loss = inputs.loss_fn(image[:BATCH], text, inputs.model.logit_scale.exp())
+            optimizer.zero_grad(set_to_none=True)
+            copies.backward(loss)
+            optimizer.step()
+            copies.sync()
+
+        yield step
