@@ -384,17 +384,20 @@ def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_pa
     drawn = np.concatenate([rng.choice(len(kinds), size=2, replace=False, p=p) for _ in range(2000)])
     assert (drawn == 0).mean() > (drawn == 1).mean() * 1.5  # without replacement: more often, not exactly 3x
     on = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_head_weight=3.0,
-                      kind_weights=(("side", 2.0),))
+                      kind_weights=(("side", 2.0),), part_head_weight=2.0)
     assert any("visibility head x3.0" in o for o in objectives(on))
+    assert any("part-present head x2.0" in o for o in objectives(on)) and warmup_record(on)["part_head_weight"] == 2.0
     assert any("side x2.0" in o for o in objectives(on))
     assert warmup_record(on)["kind_weights"] == [["side", 2.0]] and warmup_record(on)["side_head_weight"] == 3.0
     plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_head_weight=1.0)
-    assert not any("visibility head x" in o or "drawn by kind" in o for o in objectives(plain))
+    assert not any("visibility head x" in o or "drawn by kind" in o or "part-present head" in o
+                   for o in objectives(plain))
     default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
     assert default.side_head_weight == 3.0 and not default.kind_weights  # stand-in v8 (docs/demo.md: measured)
+    assert default.part_head_weight == 1.0  # measured, not kept (docs/demo.md)
 
 
-def test_the_one_sided_parts_head_weight_and_the_kind_weights_reach_the_warm_ups_steps(tmp_path: Path) -> None:
+def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_path: Path) -> None:
     """Both options change what the warm-up trains (the same seed otherwise): the head's weight scales its loss,
     the kinds' weights change which descriptions a step draws."""
     from conftest import unrendered_benchmark
@@ -407,4 +410,5 @@ def test_the_one_sided_parts_head_weight_and_the_kind_weights_reach_the_warm_ups
 
     base = short_warmup(bench, tmp_path / "base.pt", steps=2)
     assert differ(base, short_warmup(bench, tmp_path / "head.pt", steps=2, side_head_weight=1.0))
+    assert differ(base, short_warmup(bench, tmp_path / "part.pt", steps=2, part_head_weight=3.0))
     assert differ(base, short_warmup(bench, tmp_path / "kinds.pt", steps=2, kind_weights=(("side", 5.0),)))

@@ -92,6 +92,11 @@ class WarmupConfig:
     # against 81.9 / 72.1 / 76.9, views averaged 83.3 / 76.5 / 80.6 against 70.8 / 66.3 / 79.6, the other rows
     # within 4 points; 14 of the 21 thresholds met against 12 (docs/demo.md, 2026-12-24)
     side_head_weight: float = 3.0
+    # the part-present head's loss times this within the heads' mean (1: as every head). At 3 (with the one-sided
+    # part's at 3), on the default demo's seeds 0 / 1 / 2 paired with v8: part 89.6 / 93.9 / 87.8 against 82.3 / 94.9
+    # / 81.6, but seed 1 lost colour (-3.0), taller (-4.8) and the one-sided part from the views that show it
+    # (-4.8); 14 of 21 thresholds met, as v8. At 2 on seed 0: part 88.5, taller 89.1 (docs/demo.md, 2026-12-24)
+    part_head_weight: float = 1.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
     kind_weights: tuple[tuple[str, float], ...] = ()
@@ -124,6 +129,8 @@ def objectives(cfg: WarmupConfig) -> list[str]:
         out.append("the one-sided part's visibility taught from every view its category shows it from")
     if cfg.truth and cfg.aux_weight and cfg.side_head_weight != 1.0:
         out.append(f"the one-sided part's visibility head x{cfg.side_head_weight} within the heads' mean")
+    if cfg.truth and cfg.aux_weight and cfg.part_head_weight != 1.0:
+        out.append(f"the part-present head x{cfg.part_head_weight} within the heads' mean")
     if cfg.kind_weights:
         out.append("descriptions drawn by kind: " + ", ".join(f"{k} x{w}" for k, w in cfg.kind_weights))
     return out
@@ -136,7 +143,8 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
             "count_where_visible": cfg.count_where_visible, "side_where_seen": cfg.side_where_seen,
-            "side_head_weight": cfg.side_head_weight, "kind_weights": [list(kw) for kw in cfg.kind_weights],
+            "side_head_weight": cfg.side_head_weight, "part_head_weight": cfg.part_head_weight,
+            "kind_weights": [list(kw) for kw in cfg.kind_weights],
             "replicas": cfg.replicas,
             "device": str(resolve_device(cfg.device)),
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
@@ -312,7 +320,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()}).to(device)
-    head_weight = {h: cfg.side_head_weight if h == "side_visible" else 1.0 for h in HEADS}
+    head_weight = {h: {"side_visible": cfg.side_head_weight, "part": cfg.part_head_weight}.get(h, 1.0) for h in HEADS}
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
