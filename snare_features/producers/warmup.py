@@ -96,7 +96,8 @@ class WarmupConfig:
     # part's at 3), on the default demo's seeds 0 / 1 / 2 paired with v8: part 89.6 / 93.9 / 87.8 against 82.3 / 94.9
     # / 81.6, but seed 1 lost colour (-3.0), taller (-4.8) and the one-sided part from the views that show it
     # (-4.8); 14 of 21 thresholds met, as v8. At 2: part 88.5 / 93.9 / 88.8, 16 of 21, but seed 0's taller 89.1
-    # against 100.0 (docs/demo.md, 2026-12-24: the candidate for v9, untried on the 800-object benchmark)
+    # against 100.0; on the 800-object benchmark at width 16: part 96.7 against 89.8, count 71.8 against 67.8, taller
+    # 90.2 against 87.3, the other rows within 1.2 (docs/demo.md, 2026-12-24: the candidate for v9)
     part_head_weight: float = 1.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
