@@ -394,7 +394,7 @@ def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_pa
                    for o in objectives(plain))
     default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
     assert default.side_head_weight == 3.0 and not default.kind_weights  # stand-in v8 (docs/demo.md: measured)
-    assert default.part_head_weight == 1.0  # measured, not kept (docs/demo.md)
+    assert default.part_head_weight == 1.0  # measured; x2 the candidate for v9, not the default yet (docs/demo.md)
 
 
 def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_path: Path) -> None:

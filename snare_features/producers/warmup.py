@@ -46,6 +46,8 @@ RECIPE = ("stand-in v8: contrastive, same-view hard negatives, view-matched one-
           "heads drawn from the warm-up's seed; the batch in two shares on two replicas, BatchNorm per share")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
+# the heads a configuration can weigh within the heads' mean, in words for the encoder's record
+HEAD_WORDS = {"side_visible": "the one-sided part's visibility head", "part": "the part-present head"}
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
 VIEW_MATCHED_KINDS = ("side", "sticker")  # descriptions paired with a view of the one-sided part
 COUNT_KINDS = ("count", "count-compare")  # with count_where_visible: paired with a view that shows the count
@@ -129,13 +131,16 @@ def objectives(cfg: WarmupConfig) -> list[str]:
                    "descriptions paired with such a view")
     if cfg.truth and cfg.aux_weight and cfg.side_where_seen:
         out.append("the one-sided part's visibility taught from every view its category shows it from")
-    if cfg.truth and cfg.aux_weight and cfg.side_head_weight != 1.0:
-        out.append(f"the one-sided part's visibility head x{cfg.side_head_weight} within the heads' mean")
-    if cfg.truth and cfg.aux_weight and cfg.part_head_weight != 1.0:
-        out.append(f"the part-present head x{cfg.part_head_weight} within the heads' mean")
+    if cfg.truth and cfg.aux_weight:
+        out += [f"{HEAD_WORDS[h]} x{w} within the heads' mean" for h, w in head_weights(cfg).items() if w != 1.0]
     if cfg.kind_weights:
         out.append("descriptions drawn by kind: " + ", ".join(f"{k} x{w}" for k, w in cfg.kind_weights))
     return out
+
+
+def head_weights(cfg: WarmupConfig) -> dict[str, float]:
+    """The weights of the heads in ``HEAD_WORDS`` within the heads' mean (every other head weighs 1)."""
+    return {"side_visible": cfg.side_head_weight, "part": cfg.part_head_weight}
 
 
 def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
@@ -322,7 +327,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()}).to(device)
-    head_weight = {h: {"side_visible": cfg.side_head_weight, "part": cfg.part_head_weight}.get(h, 1.0) for h in HEADS}
+    head_weight = {h: 1.0 for h in HEADS} | head_weights(cfg)
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
