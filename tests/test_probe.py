@@ -370,7 +370,7 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
 def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_parts_head() -> None:
     """Kind weights make a description's chance of being drawn proportional to its kind's weight (the others 1);
     a non-positive weight is refused; both options are in the encoder's record. Kinds are drawn uniformly by default,
-    and the one-sided part's visibility head weighs 3 (stand-in v8)."""
+    the one-sided part's visibility head weighs 3 and the part-present head 2 (stand-in v9)."""
     from snare_features.errors import BadInputError
     from snare_features.producers.warmup import WarmupConfig, draw_weights, objectives, warmup_record
 
@@ -389,12 +389,13 @@ def test_the_warm_up_can_draw_chosen_kinds_more_often_and_weigh_the_one_sided_pa
     assert any("part-present head x2.0" in o for o in objectives(on)) and warmup_record(on)["part_head_weight"] == 2.0
     assert any("side x2.0" in o for o in objectives(on))
     assert warmup_record(on)["kind_weights"] == [["side", 2.0]] and warmup_record(on)["side_head_weight"] == 3.0
-    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_head_weight=1.0)
+    plain = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), side_head_weight=1.0,
+                         part_head_weight=1.0)
     assert not any("visibility head x" in o or "drawn by kind" in o or "part-present head" in o
                    for o in objectives(plain))
     default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
-    assert default.side_head_weight == 3.0 and not default.kind_weights  # stand-in v8 (docs/demo.md: measured)
-    assert default.part_head_weight == 1.0  # measured; x2 the candidate for v9, not the default yet (docs/demo.md)
+    assert default.side_head_weight == 3.0 and not default.kind_weights  # since stand-in v8 (docs/demo.md: measured)
+    assert default.part_head_weight == 2.0  # stand-in v9 (docs/demo.md: measured on seeds 0-2 and at width 16)
 
 
 def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_path: Path) -> None:
@@ -410,5 +411,5 @@ def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_pat
 
     base = short_warmup(bench, tmp_path / "base.pt", steps=2)
     assert differ(base, short_warmup(bench, tmp_path / "head.pt", steps=2, side_head_weight=1.0))
-    assert differ(base, short_warmup(bench, tmp_path / "part.pt", steps=2, part_head_weight=3.0))
+    assert differ(base, short_warmup(bench, tmp_path / "part.pt", steps=2, part_head_weight=1.0))
     assert differ(base, short_warmup(bench, tmp_path / "kinds.pt", steps=2, kind_weights=(("side", 5.0),)))

@@ -40,10 +40,11 @@ from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v8: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
+RECIPE = ("stand-in v9: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
-          "(x0.3), the count taught from the views that show it, the one-sided part's visibility head x3; the "
-          "heads drawn from the warm-up's seed; the batch in two shares on two replicas, BatchNorm per share")
+          "(x0.3), the count taught from the views that show it, the one-sided part's visibility head x3, the "
+          "part-present head x2; the heads drawn from the warm-up's seed; the batch in two shares on two replicas, "
+          "BatchNorm per share")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 # the heads a configuration can weigh within the heads' mean, in words for the encoder's record
@@ -99,8 +100,8 @@ class WarmupConfig:
     # / 81.6, but seed 1 lost colour (-3.0), taller (-4.8) and the one-sided part from the views that show it
     # (-4.8); 14 of 21 thresholds met, as v8. At 2: part 88.5 / 93.9 / 88.8, 16 of 21, but seed 0's taller 89.1
     # against 100.0; on the 800-object benchmark at width 16: part 96.7 against 89.8, count 71.8 against 67.8, taller
-    # 90.2 against 87.3, the other rows within 1.2 (docs/demo.md, 2026-12-24: the candidate for v9)
-    part_head_weight: float = 1.0
+    # 90.2 against 87.3, the other rows within 1.2 (docs/demo.md, 2026-12-24). x2 is stand-in v9
+    part_head_weight: float = 2.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
     kind_weights: tuple[tuple[str, float], ...] = ()
