@@ -270,6 +270,28 @@ def test_the_warm_up_can_regress_every_objects_count_from_every_view_and_records
     assert not any(COUNT_VALUE in o for o in objectives(plain))
 
 
+def test_the_warm_ups_size_targets_are_log_height_and_width_standardised_within_the_category() -> None:
+    """The proportions head regresses what a family's size variant changes: log height and log width, standardised
+    over the category's known objects (so two categories' scales do not mix); an object without ground truth, or
+    with a size that is not a positive number (read from disk), has none. Off by default; the record says so."""
+    from snare_features.producers.warmup import SIZE_VALUE, WarmupConfig, objectives, size_targets, warmup_record
+
+    rec = {"colour": "red", "part": True, "side": False, "count": 3, "sticker": 1}
+    truth = {"short": rec | {"category": "mug", "height": 1.0, "width": 2.0},
+             "tall": rec | {"category": "mug", "height": 4.0, "width": 2.0},
+             "bed": rec | {"category": "bed", "height": 9.0, "width": 3.0},
+             "bad": rec | {"category": "bed", "height": "9", "width": 3.0}}
+    objects = [(Path("shots"), o) for o in (*truth, "unknown")]
+    out = size_targets(objects, truth)
+    assert torch.allclose(out[:2, 0], torch.tensor([-1.0, 1.0]), atol=1e-4)  # log heights 0 and log 4, z-scored
+    assert torch.allclose(out[:3, 1], torch.zeros(3), atol=1e-4)  # one width per category: no direction to learn
+    assert out[2, 0].abs() < 1e-4 and out[3:].isnan().all()  # a category of one known object; none for the rest
+    default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
+    on = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), size_weight=0.3)
+    assert default.size_weight == 0.0 and not any(SIZE_VALUE in o for o in objectives(default))
+    assert any(f"{SIZE_VALUE} x0.3" in o for o in objectives(on)) and warmup_record(on)["size_weight"] == 0.3
+
+
 def test_the_warm_up_can_teach_the_one_sided_part_in_view_from_every_view_its_category_shows_it_from() -> None:
     """With side_where_seen, the visibility head's "in view" targets are the category's SIDE_SEEN_IN (a bed's
     profile views 6 and 10 too, a sofa's 7-9 only), the other views of an object with the part have none, and an
@@ -412,4 +434,5 @@ def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_pat
     base = short_warmup(bench, tmp_path / "base.pt", steps=2)
     assert differ(base, short_warmup(bench, tmp_path / "head.pt", steps=2, side_head_weight=1.0))
     assert differ(base, short_warmup(bench, tmp_path / "part.pt", steps=2, part_head_weight=1.0))
+    assert differ(base, short_warmup(bench, tmp_path / "size.pt", steps=2, size_weight=1.0))
     assert differ(base, short_warmup(bench, tmp_path / "kinds.pt", steps=2, kind_weights=(("side", 5.0),)))

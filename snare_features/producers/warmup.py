@@ -50,6 +50,7 @@ HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible
 # the heads a configuration can weigh within the heads' mean, in words for the encoder's record
 HEAD_WORDS = {"side_visible": "the one-sided part's visibility head", "part": "the part-present head"}
 COUNT_VALUE = "count_value"  # the count regressed by one linear unit: a direction shared by every category
+SIZE_VALUE = "size_value"  # log height and log width, standardised within the category: two shared directions
 VIEW_MATCHED_KINDS = ("side", "sticker")  # descriptions paired with a view of the one-sided part
 COUNT_KINDS = ("count", "count-compare")  # with count_where_visible: paired with a view that shows the count
 IGNORE = -100  # cross_entropy's ignore_index: no target for this image (an object without ground truth)
@@ -102,6 +103,11 @@ class WarmupConfig:
     # against 100.0; on the 800-object benchmark at width 16: part 96.7 against 89.8, count 71.8 against 67.8, taller
     # 90.2 against 87.3, the other rows within 1.2 (docs/demo.md, 2026-12-24). x2 is stand-in v9
     part_head_weight: float = 2.0
+    # also regress the object's proportions (log height and log width, each standardised within its category, so
+    # a family's size variant differs from its base along one direction) with one linear unit of two outputs, times
+    # this within the heads' mean, like the count's (0: no such head). A pair of one family that differs in height
+    # is what "the taller one" and the probe's taller-of-a-pair compare
+    size_weight: float = 0.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
     kind_weights: tuple[tuple[str, float], ...] = ()
@@ -127,6 +133,9 @@ def objectives(cfg: WarmupConfig) -> list[str]:
         heads = [*HEADS, *([f"{COUNT_VALUE} x{cfg.count_weight}"] if cfg.count_weight else [])]
         out.append(f"x{cfg.aux_weight}: per-view auxiliary heads from the generator's ground truth "
                    f"({', '.join(heads)}), dropped before the weights are saved")
+    if cfg.truth and cfg.aux_weight and cfg.size_weight:
+        out.append(f"{SIZE_VALUE} x{cfg.size_weight}: log height and log width regressed, standardised within the "
+                   f"category")
     if cfg.truth and cfg.count_where_visible:
         out.append("the count taught from the views that show it: its heads' targets there only, and count "
                    "descriptions paired with such a view")
@@ -152,6 +161,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "count_scalar": cfg.count_weight > 0, "count_scalar_weight": cfg.count_weight,
             "count_where_visible": cfg.count_where_visible, "side_where_seen": cfg.side_where_seen,
             "side_head_weight": cfg.side_head_weight, "part_head_weight": cfg.part_head_weight,
+            "size_weight": cfg.size_weight,
             "kind_weights": [list(kw) for kw in cfg.kind_weights],
             "replicas": cfg.replicas,
             "device": str(resolve_device(cfg.device)),
@@ -242,6 +252,24 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
     return targets, sizes
 
 
+def size_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]]) -> torch.Tensor:
+    """Per object, log height and log width standardised over the known objects of its category (NaN: no ground
+    truth, or a record without a positive height and width): the proportions every view shows, a family's size
+    variant one step along them from its base."""
+    out = torch.full((len(objects), 2), float("nan"))
+    known: dict[str, list[int]] = {}
+    for i, (_, o) in enumerate(objects):
+        rec = truth.get(o)
+        sizes = [rec.get(k) for k in ("height", "width")] if rec is not None else []
+        if sizes and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in sizes):
+            out[i] = torch.tensor(sizes, dtype=torch.float64).log().float()
+            known.setdefault(rec["category"], []).append(i)
+    for rows in known.values():
+        values = out[rows]
+        out[rows] = (values - values.mean(0)) / (values.std(0, unbiased=False) + 1e-6)
+    return out
+
+
 def count_view_choices(kinds: list[str | None], targets: list[tuple[Path, str]], records: dict[str, dict[str, Any]],
                        cfg: WarmupConfig) -> dict[int, list[int]]:
     """Description index -> the view positions that show its target's count, for the count descriptions whose
@@ -326,6 +354,9 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         count_mean, count_std = (counts.mean(), counts.std() + 1e-6) if counts.numel() > 1 else (0.0, 1.0)
         if not cfg.count_weight:
             del truth[COUNT_VALUE], sizes[COUNT_VALUE]
+        if cfg.size_weight:
+            proportions = size_targets(objects, records)
+            sizes[SIZE_VALUE] = 2
         width = model.visual.output_dim
         heads = torch.nn.ModuleDict({h: torch.nn.Linear(width, n) for h, n in sizes.items()}).to(device)
     head_weight = {h: 1.0 for h in HEADS} | head_weights(cfg)
@@ -377,6 +408,10 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                     known_rows = known_now.nonzero().squeeze(1).to(device)  # an index, not a mask: no sync on a GPU
                     aux.append(cfg.count_weight * torch.nn.functional.mse_loss(
                         heads[COUNT_VALUE](raw[known_rows]).squeeze(-1), value.to(device)))
+                if cfg.size_weight and (known_size := ~proportions[rows].isnan().any(1)).any():
+                    size_rows = known_size.nonzero().squeeze(1)
+                    aux.append(cfg.size_weight * torch.nn.functional.mse_loss(
+                        heads[SIZE_VALUE](raw[size_rows.to(device)]), proportions[rows][size_rows].to(device)))
                 loss = loss + cfg.aux_weight * torch.stack(aux).mean()
             optimizer.zero_grad(set_to_none=True)
             replicas.backward(loss)
