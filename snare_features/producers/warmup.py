@@ -106,7 +106,9 @@ class WarmupConfig:
     # also regress the object's proportions (log height and log width, each standardised within its category, so
     # a family's size variant differs from its base along one direction) with one linear unit of two outputs, times
     # this within the heads' mean, like the count's (0: no such head). A pair of one family that differs in height
-    # is what "the taller one" and the probe's taller-of-a-pair compare
+    # is what "the taller one" and the probe's taller-of-a-pair compare. At 1, on the default demo's seeds 0-2
+    # paired with v9 (an AVX-512 CPU): taller +6.5 / +4.7 / 0 (at 100), wider +27.8 / +4.8 / +19.4, but 13 of the
+    # 21 thresholds met against 14 (seed 0's part 84.4, seed 2's views averaged -8.2; docs/demo.md, 2026-12-24)
     size_weight: float = 0.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
