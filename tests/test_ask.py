@@ -34,7 +34,9 @@ TOL = 1e-5
 
 @pytest.fixture(scope="module")
 def runs(tiny_store, tmp_path_factory) -> dict[str, Path]:
-    """One-epoch runs of each model over the tiny store (zero-shot: its one evaluation)."""
+    """One-epoch runs of each model over the tiny store (zero-shot: its one evaluation), in fp32: the default, auto,
+    is bf16 on a CPU with AVX512-BF16, whose sums depend on the batch's shape, and these tests compare ask with eval
+    to 1e-5."""
     base = tmp_path_factory.mktemp("ask_runs")
     out = {}
     for name, options in RUNS.items():
@@ -42,7 +44,7 @@ def runs(tiny_store, tmp_path_factory) -> dict[str, Path]:
             options = {**options, "options": SMALL_MAGIC | options.get("options", {})}
         cfg = TrainConfig(train=str(tiny_store.train), val=str(tiny_store.val), store=str(tiny_store.store_path),
                           out=str(base / name), epochs=1 if options.get("model") != "zero-shot" else 0,
-                          batch_size=32, warmup_steps=5, device="cpu", **options)
+                          batch_size=32, warmup_steps=5, device="cpu", **({"precision": "fp32"} | options))
         train(cfg, progress=False)
         out[name] = base / name
     return out

@@ -64,7 +64,7 @@ def test_bf16_trains_on_cpu_deterministically(tiny_store, tmp_path: Path) -> Non
                                  "threads": str(torch.get_num_threads())}]
     state = torch.load(tmp_path / "a/last.pt", weights_only=True)
     assert all(t.device.type == "cpu" for t in state["model"].values()) and state["scaler"] is None
-    fp32 = train(config(tiny_store, tmp_path / "fp32", device="cpu", **few), progress=False)
+    fp32 = train(config(tiny_store, tmp_path / "fp32", device="cpu", precision="fp32", **few), progress=False)
     assert read_metrics(tmp_path / "a") != read_metrics(tmp_path / "fp32")  # autocast really changed the sums
     assert abs(fp32["best"]["all"] - summary["best"]["all"]) < 0.2
 

@@ -259,7 +259,8 @@ def test_all_real_snare_annotations(tmp_path):
 
 # -- interrupted and failing runs: --force killed or out of disk, Ctrl-C, read-only stores, refused options ------
 SNARE_FEAT_CMD = str(SNARE_FEAT)
-TINY = ["--model", str(TINY_CONFIG), "--pretrained", "none", "--workers", "0"]
+# fp32 as the Python API's EncoderSpec: the CLI's default, auto, is bf16 on a CPU with AVX512-BF16
+TINY = ["--model", str(TINY_CONFIG), "--pretrained", "none", "--workers", "0", "--precision", "fp32"]
 
 
 def image_rows(store: str) -> dict[str, np.ndarray]:

@@ -523,7 +523,7 @@ def check_half_removed(tmp_path: Path, store: Path, key: str, other: str, cfg: E
     assert verify.returncode == 1 and f"group {key} is half removed" in verify.stdout and finish in verify.stdout
     one_line_error(snare_feat_here("export", "--store", store, "--encoder", key, "--out", tmp_path / "x.h5"), finish)
     args = ["--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--model", TINY_CONFIG,
-            "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--store", store]
+            "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--precision", "fp32", "--store", store]
     one_line_error(snare_feat_here("extract", *args), "half removed", finish)
     result = snare_feat_here("rm", "--encoder", key, "--store", store)
     assert result.returncode == 0, result.stderr
@@ -549,7 +549,8 @@ def test_copy_holds_the_source_lock_so_extract_force_and_rm_wait_for_it(tmp_path
             time.sleep(0.01)
         assert proc.poll() is None, proc.communicate()
         extract = ["extract", "--screenshots", tmp_path / "shots", "--annotations", cfg.annotations[0], "--model",
-                   TINY_CONFIG, "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--store", src]
+                   TINY_CONFIG, "--pretrained", "none", "--workers", "0", "--dtype", "float32", "--precision", "fp32",
+                   "--store", src]
         one_line_error(snare_feat_here(*extract, "--force"), key, f"being written by pid {proc.pid}")
         one_line_error(snare_feat_here("rm", "--encoder", key, "--store", src), key, f"being written by pid {proc.pid}")
         fifo = chunk.with_name("fifo")
