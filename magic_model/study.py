@@ -271,6 +271,11 @@ CLAIMS = (
 )
 
 
+# the paper's view claim as the fewer-views rows measure it: MAGiC's per-seed gain from one view to all of them
+# against MATCH's (Welch on the gains); tested where both 1-view rows ran (`--views` holding 1)
+VIEWS_CLAIM = "gain from 1 view to all, MAGiC's against MATCH's"
+
+
 def kind_counts(per_row: list[str], correct: Any, labelled: Any) -> dict[str, list[int]]:
     """Per kind, [correct, labelled] entries (every view draw counted): what a claim over several kinds pools."""
     out: dict[str, list[int]] = {}
@@ -337,9 +342,30 @@ def claim_tests(scores: dict[str, dict[str, list[dict[str, Any]]]]) -> list[dict
             result[split] = {"magic": magic, "variant": other, "magic_mean": seed_mean(magic),
                              "variant_mean": seed_mean(other), "test": welch(magic, other)}
         out.append(result)
+    if all(name in scores for name in (REFERENCE, "match", f"{REFERENCE}-1v", "match-1v")):
+        out.append(views_claim(scores))
     for split in ("val", "test"):
         add_adjusted_p([c[split]["test"] for c in out if split in c])
     return out
+
+
+def view_gains(scores: dict[str, dict[str, list[dict[str, Any]]]], model: str, split: str) -> list[float]:
+    """Per seed that both rows ran, `model`'s accuracy (all entries) with every stored view minus with one."""
+    one = {r["seed"]: r["all"] for r in scores[f"{model}-1v"].get(split, []) if r["all"] is not None}
+    return [r["all"] - one[r["seed"]] for r in scores[model].get(split, [])
+            if r["all"] is not None and r["seed"] in one]
+
+
+def views_claim(scores: dict[str, dict[str, list[dict[str, Any]]]]) -> dict[str, Any]:
+    """The claim that MAGiC's accuracy grows with the number of views more than MATCH's: per split, the two
+    models' per-seed gains from one view to all, and Welch's test of MAGiC's against MATCH's (positive: the
+    paper's direction)."""
+    result: dict[str, Any] = {"claim": VIEWS_CLAIM, "variant": "match", "kinds": None}
+    for split in scores[REFERENCE]:
+        magic, match = view_gains(scores, REFERENCE, split), view_gains(scores, "match", split)
+        result[split] = {"magic": magic, "variant": match, "magic_mean": seed_mean(magic),
+                         "variant_mean": seed_mean(match), "test": welch(magic, match)}
+    return result
 
 
 def welch(values: list[float], reference: list[float]) -> dict[str, Any] | None:

@@ -227,3 +227,32 @@ def test_study_summary_corrects_the_rows_p_values_and_tests_each_claim_on_its_ki
     assert "view context on one-sided parts (vs no-view-context, kinds side)" in table
     line = next(x for x in table.splitlines() if x.startswith("no-view-context"))
     assert f"p = {tests[1]['p']:.3g} ({tests[1]['p_adjusted']:.3g})" in line
+
+
+def test_the_views_claim_compares_magics_gain_from_one_view_with_matchs_where_the_one_view_rows_ran(
+        tmp_path: Path) -> None:
+    """MAGiC's accuracy should grow with the views more than MATCH's: per seed, all views minus one view for each
+    model, Welch's test of the two gains (scipy), corrected with the other claims; no such claim without the
+    1-view rows (the test above: five claims)."""
+    from magic_model.study import VIEWS_CLAIM, summarize_study
+
+    scores = made_up_scores()
+    one_view = {"magic-1v": (0.70, 0.74, 0.72), "match-1v": (0.80, 0.77, 0.83)}
+    for name, values in one_view.items():
+        scores[name] = {split: [{"seed": seed, "visual": a, "blind": a, "all": a + shift} for seed, a in
+                                enumerate(values)] for split, shift in (("val", 0.0), ("test", -0.01))}
+    base = TrainConfig(train="train.json", val="val.json", out=str(tmp_path / "study"), store="s.zarr")
+    names = ("magic", "no-view-context", "no-object-context", "match", "magic-1v", "match-1v")
+    variants = [v for v in study_variants((1,)) if v.name in names]
+    result = summarize_study(scores, StudyConfig(base, (0, 1, 2), views=(1,)), variants, 8)
+    assert len(result["claims"]) == 6
+    views = next(c for c in result["claims"] if c["claim"] == VIEWS_CLAIM)["test"]
+    magic_gain = [0.80 - 0.70, 0.82 - 0.74, 0.81 - 0.72]  # the test split's shift cancels within a model
+    match_gain = [0.81 - 0.80, 0.79 - 0.77, 0.83 - 0.83]
+    assert views["magic"] == pytest.approx(magic_gain) and views["variant"] == pytest.approx(match_gain)
+    expected = stats.ttest_ind(magic_gain, match_gain, equal_var=False)
+    assert views["test"]["p"] == pytest.approx(expected.pvalue) and views["test"]["diff"] > 0
+    claim_p = [c["test"]["test"]["p"] for c in result["claims"]]
+    assert [c["test"]["test"]["p_adjusted"] for c in result["claims"]] == \
+        pytest.approx(list(stats.false_discovery_control(claim_p)))
+    assert VIEWS_CLAIM in format_study(result)
