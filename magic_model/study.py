@@ -342,7 +342,7 @@ def claim_tests(scores: dict[str, dict[str, list[dict[str, Any]]]]) -> list[dict
             result[split] = {"magic": magic, "variant": other, "magic_mean": seed_mean(magic),
                              "variant_mean": seed_mean(other), "test": welch(magic, other)}
         out.append(result)
-    if all(name in scores for name in (REFERENCE, "match", f"{REFERENCE}-1v", "match-1v")):
+    if all(name in scores for model in VIEWS_MODELS for name in (model, f"{model}-1v")):
         out.append(views_claim(scores))
     for split in ("val", "test"):
         add_adjusted_p([c[split]["test"] for c in out if split in c])

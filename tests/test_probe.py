@@ -280,7 +280,8 @@ def test_the_warm_ups_size_targets_are_log_height_and_width_standardised_within_
     truth = {"short": rec | {"category": "mug", "height": 1.0, "width": 2.0},
              "tall": rec | {"category": "mug", "height": 4.0, "width": 2.0},
              "bed": rec | {"category": "bed", "height": 9.0, "width": 3.0},
-             "bad": rec | {"category": "bed", "height": "9", "width": 3.0}}
+             "bad": rec | {"category": "bed", "height": "9", "width": 3.0},
+             "infinite": rec | {"category": "bed", "height": float("inf"), "width": 3.0}}
     objects = [(Path("shots"), o) for o in (*truth, "unknown")]
     out = size_targets(objects, truth)
     assert torch.allclose(out[:2, 0], torch.tensor([-1.0, 1.0]), atol=1e-4)  # log heights 0 and log 4, z-scored

@@ -23,6 +23,7 @@ The result is a stand-in, clearly not CLIP: ``warmup_record`` says how it was tr
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -256,14 +257,15 @@ def head_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any
 
 def size_targets(objects: list[tuple[Path, str]], truth: dict[str, dict[str, Any]]) -> torch.Tensor:
     """Per object, log height and log width standardised over the known objects of its category (NaN: no ground
-    truth, or a record without a positive height and width): the proportions every view shows, a family's size
-    variant one step along them from its base."""
+    truth, or a record without a finite positive height and width: read from disk): the proportions every view
+    shows, a family's size variant one step along them from its base."""
     out = torch.full((len(objects), 2), float("nan"))
     known: dict[str, list[int]] = {}
     for i, (_, o) in enumerate(objects):
         rec = truth.get(o)
         sizes = [rec.get(k) for k in ("height", "width")] if rec is not None else []
-        if sizes and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in sizes):
+        if sizes and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+                         for v in sizes):
             out[i] = torch.tensor(sizes, dtype=torch.float64).log().float()
             known.setdefault(rec["category"], []).append(i)
     for rows in known.values():
@@ -410,10 +412,10 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                     known_rows = known_now.nonzero().squeeze(1).to(device)  # an index, not a mask: no sync on a GPU
                     aux.append(cfg.count_weight * torch.nn.functional.mse_loss(
                         heads[COUNT_VALUE](raw[known_rows]).squeeze(-1), value.to(device)))
-                if cfg.size_weight and (known_size := ~proportions[rows].isnan().any(1)).any():
+                if cfg.size_weight and (known_size := ~(size_now := proportions[rows]).isnan().any(1)).any():
                     size_rows = known_size.nonzero().squeeze(1)
                     aux.append(cfg.size_weight * torch.nn.functional.mse_loss(
-                        heads[SIZE_VALUE](raw[size_rows.to(device)]), proportions[rows][size_rows].to(device)))
+                        heads[SIZE_VALUE](raw[size_rows.to(device)]), size_now[size_rows].to(device)))
                 loss = loss + cfg.aux_weight * torch.stack(aux).mean()
             optimizer.zero_grad(set_to_none=True)
             replicas.backward(loss)
