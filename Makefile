@@ -17,13 +17,14 @@ demo: bootstrap
 # (MAGiC, - view context, - object context, MATCH; `--variants`/`--views` give the full table). 10 epochs: MAGiC's
 # validation plateaus from epoch 6 at this size. One process with 2 threads, not --cluster local:2: two 1-thread
 # workers took about 1.7x longer per pair of runs on this 2-core machine (measured 2026-12-22, docs/performance.md).
-# Its stand-in is not held to the demo's 10 minutes: the ResNet of width 16 and 2,200 warm-up steps (the demo's
-# width 12 at 2,000 read the exact count at 66.5 and taller at 87.3 on this benchmark: docs/study.md).
+# Its stand-in is not held to the demo's 10 minutes: the ResNet of width 16 (the demo's width 12 at 2,000 steps read
+# the exact count at 66.5 and taller at 87.3 on this benchmark: docs/study.md), and the demo's 4,000 warm-up steps
+# since stand-in v10 (2,200 before).
 STUDY_OUT := demo_out/study-800
 STUDY_DATA := $(STUDY_OUT)/benchmark/folds
 study: bootstrap
 	$(BIN)/snare-feat demo --out $(STUDY_OUT) --objects 800 --model snare_features/configs/study-clip.json \
-		--warmup-steps 2200
+		--warmup-steps 4000
 	$(BIN)/snare-feat study --train $(STUDY_DATA)/train.json --val $(STUDY_DATA)/val.json \
 		--test $(STUDY_DATA)/test_labelled.json --store $(STUDY_OUT)/features.zarr --seeds 0-4 \
 		--epochs 10 --warmup-steps 100 --variants no-view-context,no-object-context,match --views "" \

@@ -289,7 +289,9 @@ def test_the_warm_ups_size_targets_are_log_height_and_width_standardised_within_
     assert out[2, 0].abs() < 1e-4 and out[3:].isnan().all()  # a category of one known object; none for the rest
     default = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),))
     on = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), size_weight=0.3)
-    assert default.size_weight == 0.0 and not any(SIZE_VALUE in o for o in objectives(default))
+    off = WarmupConfig("m", (), Path("w.pt"), truth=(Path("objects.json"),), size_weight=0.0)
+    assert default.size_weight == 1.0 and any(SIZE_VALUE in o for o in objectives(default))  # stand-in v10
+    assert not any(SIZE_VALUE in o for o in objectives(off))
     assert any(f"{SIZE_VALUE} x0.3" in o for o in objectives(on)) and warmup_record(on)["size_weight"] == 0.3
 
 
@@ -435,5 +437,5 @@ def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_pat
     base = short_warmup(bench, tmp_path / "base.pt", steps=2)
     assert differ(base, short_warmup(bench, tmp_path / "head.pt", steps=2, side_head_weight=1.0))
     assert differ(base, short_warmup(bench, tmp_path / "part.pt", steps=2, part_head_weight=1.0))
-    assert differ(base, short_warmup(bench, tmp_path / "size.pt", steps=2, size_weight=1.0))
+    assert differ(base, short_warmup(bench, tmp_path / "size.pt", steps=2, size_weight=0.0))
     assert differ(base, short_warmup(bench, tmp_path / "kinds.pt", steps=2, kind_weights=(("side", 5.0),)))

@@ -41,11 +41,11 @@ from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
-RECIPE = ("stand-in v9: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
+RECIPE = ("stand-in v10: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
           "(x0.3), the count taught from the views that show it, the one-sided part's visibility head x3, the "
-          "part-present head x2; the heads drawn from the warm-up's seed; the batch in two shares on two replicas, "
-          "BatchNorm per share")
+          "part-present head x2, the proportions regressed by one unit of two outputs (x1); the heads drawn from "
+          "the warm-up's seed; the batch in two shares on two replicas, BatchNorm per share")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 # the heads a configuration can weigh within the heads' mean, in words for the encoder's record
@@ -109,8 +109,10 @@ class WarmupConfig:
     # this within the heads' mean, like the count's (0: no such head). A pair of one family that differs in height
     # is what "the taller one" and the probe's taller-of-a-pair compare. At 1, on the default demo's seeds 0-2
     # paired with v9 (an AVX-512 CPU): taller +6.5 / +4.7 / 0 (at 100), wider +27.8 / +4.8 / +19.4, but 13 of the
-    # 21 thresholds met against 14 (seed 0's part 84.4, seed 2's views averaged -8.2; docs/demo.md, 2026-12-24)
-    size_weight: float = 0.0
+    # 21 thresholds met against 14 (seed 0's part 84.4, seed 2's views averaged -8.2; docs/demo.md, 2026-12-24).
+    # With the demo's 4,000 steps (2,000 before) it met 7 and 6 of the 7 on seeds 0 and 1, where 4,000 steps without
+    # it met 5 and 4 (colour and taller under): stand-in v10 (docs/demo.md, 2026-12-24)
+    size_weight: float = 1.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
     # same-family pairs that differ only in the one-sided part a step (needs kinds.json; empty: uniform)
     kind_weights: tuple[tuple[str, float], ...] = ()
