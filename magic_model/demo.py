@@ -38,7 +38,8 @@ class DemoConfig:
     # 2,000 with the ResNet of width 12 on two replicas: 1,500 at width 16 fitted 10 minutes but lost the one-sided
     # part from the views that show it (70.5 against 81.9 at 2,200), width 12 steps 1.3x faster (docs/demo.md).
     # 4,000 since stand-in v10 (with the proportions head): seeds 0 and 1 met 7 and 6 of the probe's 7 thresholds
-    # against v9's 5 and 3 at 2,000, on a CPU with AVX-512 where the warm-up runs about 10 steps/s (docs/demo.md)
+    # against v9's 5 and 3 at 2,000 (seed 2: 6 and 6), on an AVX-512 CPU where the warm-up ran 6-10 steps/s by the hour
+    # (docs/demo.md)
     warmup_steps: int = 4000
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged

@@ -470,8 +470,9 @@ def plot_study(result: dict[str, Any], path: Path) -> None:
     highs = [100 * (rows[n][s]["all"]["mean"] or 50) for n in main for s in splits]
     # chance in view (bars cut higher would overstate gaps), and room for the legend over the highest bar: capped at
     # 100, bars at 96-98 ran under it (docs/study-800-v10.png before this)
-    ax_bars.set_ylim(45, max(highs) + 10)
-    ax_bars.set_yticks(range(50, 101, 10))
+    top = max(highs) + 10
+    ax_bars.set_ylim(45, top)
+    ax_bars.set_yticks(range(50, int(min(top, 100)) + 1, 10))  # within the limits: ticks outside would widen them
     ax_bars.set(ylabel="accuracy (%)", title=f"ablations: mean \u00b1 std over {len(result['seeds'])} seeds")
     ax_bars.legend(loc="upper center", ncol=3)  # above the bars, not over one
     ax_bars.grid(alpha=0.3)

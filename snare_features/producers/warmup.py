@@ -110,7 +110,7 @@ class WarmupConfig:
     # is what "the taller one" and the probe's taller-of-a-pair compare. At 1, on the default demo's seeds 0-2
     # paired with v9 (an AVX-512 CPU): taller +6.5 / +4.7 / 0 (at 100), wider +27.8 / +4.8 / +19.4, but 13 of the
     # 21 thresholds met against 14 (seed 0's part 84.4, seed 2's views averaged -8.2; docs/demo.md, 2026-12-24).
-    # With the demo's 4,000 steps (2,000 before) it met 7 and 6 of the 7 on seeds 0 and 1, where 4,000 steps without
+    # With the demo's 4,000 steps (2,000 before) it met 7, 6 and 6 of the 7 on seeds 0-2, where 4,000 steps without
     # it met 5 and 4 (colour and taller under): stand-in v10 (docs/demo.md, 2026-12-24)
     size_weight: float = 1.0
     # descriptions of these kinds are drawn this many times as often as the others, e.g. (("side", 2.0),): more
