@@ -439,3 +439,68 @@ def test_the_heads_weights_and_the_kind_weights_reach_the_warm_ups_steps(tmp_pat
     assert differ(base, short_warmup(bench, tmp_path / "part.pt", steps=2, part_head_weight=1.0))
     assert differ(base, short_warmup(bench, tmp_path / "size.pt", steps=2, size_weight=0.0))
     assert differ(base, short_warmup(bench, tmp_path / "kinds.pt", steps=2, kind_weights=(("side", 5.0),)))
+
+
+def test_the_warm_ups_compact_token_table_trains_the_same_encoder_to_the_bit(tmp_path: Path) -> None:
+    """On a CPU the warm-up trains a token table of the rows its descriptions use and puts the full table back
+    (producers/vocabulary.py): the saved weights must equal those of the full table's training, the rows no
+    description uses included, which AdamW only decayed (so they moved from their random init)."""
+    from conftest import unrendered_benchmark
+
+    from snare_features.encoders import EncoderSpec, load_encoder
+
+    bench = unrendered_benchmark(tmp_path / "bench")
+    full = short_warmup(bench, tmp_path / "full.pt", steps=3, compact_vocabulary=False)
+    compact = short_warmup(bench, tmp_path / "compact.pt", steps=3)
+    assert [n for n in full if not torch.equal(full[n], compact[n])] == []
+    init = load_encoder(EncoderSpec(model=str(DEMO_CONFIG), pretrained="none")).model.token_embedding.weight
+    moved = (compact["token_embedding.weight"] != init).any(1)
+    assert moved.sum() > 1000  # every row decayed, not only the few hundred the descriptions use
+
+
+def test_the_compact_token_table_keeps_the_text_towers_output_and_knows_where_it_applies() -> None:
+    """Token ids map to their rank among the used ids, an order-keeping map, so argmax pooling (the end-of-text
+    token has the highest id) reads the same position and the text embedding is the same; a tower that pools at a
+    named end-of-text id would need that id mapped too, so the table is left whole there."""
+    from snare_features.encoders import EncoderSpec, load_encoder
+    from snare_features.producers.vocabulary import CompactVocabulary
+
+    encoder = load_encoder(EncoderSpec(model=str(DEMO_CONFIG), pretrained="none"))
+    model = encoder.model.eval()
+    tokens = encoder.tokenizer(["a red mug with a handle", "the taller of the two lamps", "three legs"])
+    with torch.no_grad():
+        before = model.encode_text(tokens)
+        assert CompactVocabulary.applies(model)
+        vocabulary = CompactVocabulary(model, tokens)
+        assert model.token_embedding.num_embeddings == len(torch.unique(tokens)) < 30
+        assert torch.equal(model.encode_text(vocabulary.remap(tokens)), before)
+        vocabulary.restore([], weight_decay=0.1)
+        assert model.token_embedding.num_embeddings == 49408 and torch.equal(model.encode_text(tokens), before)
+    model.text_pool_type = "eos"
+    assert not CompactVocabulary.applies(model)
+
+
+def test_the_warm_ups_precision_is_resolved_for_its_device_recorded_and_trains_the_image_tower_in_bf16(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The warm-up's image tower can run under bf16 autocast (auto: where the CPU computes bf16 natively, as
+    training's --precision auto): the record names the concrete precision, fp16 (which would need loss scaling) is
+    refused, and a bf16 warm-up saves fp32 weights that differ from the fp32 warm-up's."""
+    from conftest import unrendered_benchmark
+
+    from snare_features import devices
+    from snare_features.errors import BadInputError
+    from snare_features.producers.warmup import WarmupConfig, warmup_precision, warmup_record
+
+    monkeypatch.setattr(devices, "cpu_flags", lambda: {"avx2"})
+    assert warmup_precision("auto", "cpu") == "fp32" and warmup_precision("bf16", "cpu") == "bf16"
+    monkeypatch.setattr(devices, "cpu_flags", lambda: {"avx512f", "avx512_bf16"})
+    assert warmup_precision("auto", "cpu") == "bf16" and warmup_precision("fp32", "cpu") == "fp32"
+    with pytest.raises(BadInputError, match="fp16"):
+        warmup_precision("fp16", "cpu")
+    assert warmup_record(WarmupConfig("m", (), Path("w.pt"), precision="auto"))["precision"] == "bf16"
+    assert warmup_record(WarmupConfig("m", (), Path("w.pt")))["precision"] == "fp32"  # the default
+    bench = unrendered_benchmark(tmp_path / "bench")
+    fp32 = short_warmup(bench, tmp_path / "fp32.pt", steps=2)
+    bf16 = short_warmup(bench, tmp_path / "bf16.pt", steps=2, precision="bf16")
+    assert all(t.dtype == fp32[n].dtype for n, t in bf16.items())
+    assert not torch.equal(fp32["visual.conv1.weight"], bf16["visual.conv1.weight"])

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -32,13 +33,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from snare_features.devices import resolve_device
+from snare_features.devices import resolve_device, resolve_precision
 from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
+from snare_features.producers.vocabulary import CompactVocabulary
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
 
 RECIPE = ("stand-in v10: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
@@ -124,6 +126,13 @@ class WarmupConfig:
     # each share has its own BatchNorm statistics (producers/replicas.py). On a CPU the shares run in threads of one
     # torch thread each: a step 1.16-1.26x faster than one replica on two torch threads (2 cores, paired)
     replicas: int = 2
+    # on a CPU, the text tower trains a token table of the rows the descriptions use, and the full table is put
+    # back at the end: the same weights to the bit, a step about a tenth faster (producers/vocabulary.py). Off:
+    # only for the test that checks the two agree
+    compact_vocabulary: bool = True
+    # the image tower's autocast: fp32 (none), bf16, or auto (bf16 where the device computes it natively, else fp32:
+    # fp16 would need loss scaling). The text tower, the heads and the losses stay fp32. Recorded concrete
+    precision: str = "fp32"
 
 
 def objectives(cfg: WarmupConfig) -> list[str]:
@@ -169,7 +178,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "size_weight": cfg.size_weight,
             "kind_weights": [list(kw) for kw in cfg.kind_weights],
             "replicas": cfg.replicas,
-            "device": str(resolve_device(cfg.device)),
+            "device": str(resolve_device(cfg.device)), "precision": warmup_precision(cfg.precision, cfg.device),
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -309,11 +318,22 @@ def share_layout(batch_size: int, replicas: int) -> tuple[list[torch.Tensor], li
     return shares, share_rows, torch.cat(share_rows).argsort()
 
 
-def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """A share of a warm-up step on its replica: its views' raw image embeddings, its descriptions' normalised
-    text embeddings."""
-    return model.encode_image(views.contiguous(memory_format=torch.channels_last)), \
-        model.encode_text(tokens, normalize=True)
+def warmup_precision(precision: str, device: str) -> str:
+    """The image tower's concrete precision in a warm-up on ``device``: ``precision`` (auto, fp32 or bf16)
+    resolved, auto's fp16 (a GPU without bf16) as fp32."""
+    if precision not in ("auto", "fp32", "bf16"):
+        raise BadInputError(f"warm-up precision {precision!r}: choose auto, fp32 or bf16")
+    return "bf16" if resolve_precision(precision, resolve_device(device)) == "bf16" else "fp32"
+
+
+def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor,
+                 precision: str = "fp32") -> tuple[torch.Tensor, ...]:
+    """A share of a warm-up step on its replica: its views' raw image embeddings (fp32, whatever the tower's
+    autocast), its descriptions' normalised text embeddings. Autocast is per thread: entered here, in the
+    replica's own thread."""
+    with torch.autocast(views.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        image = model.encode_image(views.contiguous(memory_format=torch.channels_last))
+    return image.float(), model.encode_text(tokens, normalize=True)
 
 
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
@@ -322,6 +342,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
 
     encoder = load_encoder(EncoderSpec(model=cfg.model, pretrained="none", device=cfg.device))
     device = encoder.device
+    precision = warmup_precision(cfg.precision, cfg.device)
     # channels-last: a demo warm-up step took 131-171 ms against 198-235 contiguous, quiet (contention.py)
     model = encoder.model.train().to(memory_format=torch.channels_last)
     texts: list[str] = []
@@ -343,6 +364,10 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     images = torch.stack([torch.stack([encoder.preprocess(load_rgb(p)) for p in sources[s].view_paths(o)])
                           for s, o in objects])  # (objects, views, 3, H, W): decoded once
     tokens = encoder.tokenizer(texts)
+    vocabulary = None
+    if cfg.compact_vocabulary and device.type == "cpu" and CompactVocabulary.applies(model):
+        vocabulary = CompactVocabulary(model, tokens)  # before the optimizer and the replicas see the model
+        tokens = vocabulary.remap(tokens)
     target_rows = torch.tensor([row[t] for t in targets])
     distractor_rows = torch.tensor([row[d] for d in distractors])
     showing = [k for k, v in enumerate(cfg.views) if v in SIDE_SHOWN_IN]
@@ -375,6 +400,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     draw = draw_weights(kinds, cfg.kind_weights)
     shares, share_rows, unshare = share_layout(batch_size, cfg.replicas)
     unshare = unshare.to(device)
+    learning_rates: list[float] = []  # each step's, for the token rows no description uses (vocabulary.py)
     with Replicas(model, len(shares), threads=device.type == "cpu") as replicas:
         bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
         for _ in bar:
@@ -391,8 +417,9 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
             batch = images[rows, views]
             batch = augment_views(batch, rng) if cfg.augment else batch
-            outputs = replicas.forward(encode_share, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
-                                                      for k, share in enumerate(shares)])
+            encode = partial(encode_share, precision=precision)
+            outputs = replicas.forward(encode, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
+                                                for k, share in enumerate(shares)])
             raw = torch.cat([image for image, _ in outputs])[unshare]
             image_features = torch.nn.functional.normalize(raw, dim=-1)
             text_features = torch.cat([text for _, text in outputs])
@@ -421,10 +448,13 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
                 loss = loss + cfg.aux_weight * torch.stack(aux).mean()
             optimizer.zero_grad(set_to_none=True)
             replicas.backward(loss)
+            learning_rates.append(optimizer.param_groups[0]["lr"])
             optimizer.step()
             replicas.sync()
             schedule.step()
             bar.set_postfix(loss=f"{loss.item():.3f}")
+    if vocabulary is not None:
+        vocabulary.restore(learning_rates, cfg.weight_decay)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     model = model.cpu().to(memory_format=torch.contiguous_format)  # an ordinary checkpoint, whatever loads it
     atomic_write(cfg.out, lambda tmp: torch.save(model.state_dict(), tmp))  # the heads are not part of it

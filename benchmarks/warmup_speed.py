@@ -1,0 +1,86 @@
+"""The demo encoder's warm-up step three ways, side by side in one process (blocks of steps alternate, so all see
+the same machine): the full 49,408-row token table in fp32 (the warm-up before 2026-12-24), the table of the rows
+the descriptions use (producers/vocabulary.py: the same weights to the bit), and that with the image tower under
+bf16 autocast (WarmupConfig.precision, what ``--precision auto`` gives on a CPU with native bf16).
+
+    python benchmarks/warmup_speed.py [--blocks 8] [--steps 10] [--threads 2]
+
+The step is the warm-up's (benchmarks/warmup_step.py) on two replicas. Prints each block and the medians, with the
+machine's load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import functools
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+SETTINGS = {"full": "full token table, fp32", "compact": "compact token table, fp32",
+            "compact-bf16": "compact token table, image tower bf16"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--blocks", type=int, default=8, help="blocks of steps per setting")
+    parser.add_argument("--steps", type=int, default=10, help="steps per block")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the two replicas split them)")
+    args = parser.parse_args()
+
+    from snare_features import runtime
+
+    runtime.quiet_openmp()  # what the console script runs with (OMP_WAIT_POLICY=PASSIVE), before torch loads OpenMP
+    torch.set_num_threads(args.threads)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from warmup_step import demo_inputs, warmup_steps
+
+    from snare_features.producers import warmup
+    from snare_features.producers.vocabulary import CompactVocabulary
+
+    base = demo_inputs()
+    setups = {}
+    for name in SETTINGS:
+        inputs = dataclasses.replace(base, model=copy.deepcopy(base.model))
+        if name != "full":
+            vocabulary = CompactVocabulary(inputs.model, inputs.tokens)
+            inputs = dataclasses.replace(inputs, tokens=vocabulary.remap(inputs.tokens))
+        encode = functools.partial(warmup.encode_share, precision="bf16" if name.endswith("bf16") else "fp32")
+        setups[name] = (inputs, torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True), encode)
+    plain = warmup.encode_share
+
+    def block(name: str, steps: int) -> float:
+        inputs, optimizer, encode = setups[name]
+        warmup.encode_share = encode  # what warmup_steps looks up
+        try:
+            with warmup_steps(inputs, optimizer, 2) as step:
+                start = time.perf_counter()
+                for _ in range(steps):
+                    step()
+                return 1000 * (time.perf_counter() - start) / steps
+        finally:
+            warmup.encode_share = plain
+
+    for name in SETTINGS:
+        block(name, 2)  # first steps allocate
+    times: dict[str, list[float]] = {name: [] for name in SETTINGS}
+    print(f"load average before: {os.getloadavg()[0]:.2f}; torch threads {args.threads}; {os.cpu_count()} cores")
+    for b in range(args.blocks):
+        for name in list(SETTINGS) if b % 2 == 0 else list(SETTINGS)[::-1]:
+            times[name].append(block(name, args.steps))
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    full = statistics.median(times["full"])
+    print("| setting | ms/step, median | speed-up | blocks |\n|---|---:|---:|---|")
+    for name, label in SETTINGS.items():
+        median = statistics.median(times[name])
+        print(f"| {label} | {median:.1f} | {full / median:.2f}x | {', '.join(f'{t:.0f}' for t in times[name])} |")
+
+
+if __name__ == "__main__":
+    main()
