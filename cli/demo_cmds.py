@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from cli.app import app, on_interrupt
-from cli.options import DeviceOpt, PrecisionOpt
+from cli.options import DemoPrecisionOpt, DeviceOpt
 from magic_model.demo import DemoConfig
 
 _DEFAULT = DemoConfig()  # the built-in default, shown in --help
@@ -35,7 +35,7 @@ def demo(
                     "--pretrained).")] = _DEFAULT.pretrain_objects,
     seed: Annotated[int, typer.Option(help="Seed of the benchmark, the warm-up and training.")] = _DEFAULT.seed,
     device: DeviceOpt = "auto",
-    precision: PrecisionOpt = None,
+    precision: DemoPrecisionOpt = None,
 ) -> None:
     """Synthesise a SNARE-format benchmark, render it, extract features, train MAGiC and MATCH, report.
 

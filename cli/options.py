@@ -15,12 +15,16 @@ StoreOpt = Annotated[str, typer.Option("--store", help=STORE_HELP)]
 RunDir = Annotated[Path, typer.Argument(help="A run directory written by `snare-feat train --out`.")]
 DeviceOpt = Annotated[str, typer.Option(help="auto (a GPU when there is one) | cpu | cuda | cuda:N.",
                                         callback=check_device)]
-PrecisionOpt = Annotated[Precision | None, typer.Option(help=(
+PRECISION_HELP = (
     "Autocast precision of training (weights, optimizer, loss and metrics stay fp32; fp16 adds loss scaling). "
     "auto: bf16 on CUDA (fp16 on GPUs without bf16) and on CPUs with native bf16 (AVX512-BF16 or AMX), fp32 on "
     "other CPUs, where bf16 is emulated and slower (an AMD EPYC without AVX-512 trained at 13-16 samples/s in bf16 "
     "against 188 in fp32); a CPU run's bf16 numbers depend on the thread count. The run records the concrete "
-    "precision. [default: auto]"))]
+    "precision.")
+PrecisionOpt = Annotated[Precision | None, typer.Option(help=PRECISION_HELP + " [default: auto]")]
+DemoPrecisionOpt = Annotated[Precision | None, typer.Option(help=(
+    PRECISION_HELP + " In the demo also of the warm-up's image tower (fp16: fp32 there); its record says which. "
+    "[default: auto]"))]
 RunPrecisionOpt = Annotated[Precision | None, typer.Option(help=(
     "Autocast precision (auto: the device's native one, as in train). [default: the run's]"))]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print only the result, as one JSON line (for scripts).")]

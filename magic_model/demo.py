@@ -39,8 +39,11 @@ class DemoConfig:
     # part from the views that show it (70.5 against 81.9 at 2,200), width 12 steps 1.3x faster (docs/demo.md).
     # 4,000 since stand-in v10 (with the proportions head): seeds 0 and 1 met 7 and 6 of the probe's 7 thresholds
     # against v9's 5 and 3 at 2,000 (seed 2: 6 and 6), on an AVX-512 CPU where the warm-up ran 6-10 steps/s by the hour
-    # (docs/demo.md)
-    warmup_steps: int = 4000
+    # (docs/demo.md). 3,600 since 2026-12-24 with the image tower in bf16 where the CPU computes it natively
+    # (--precision auto) and the compact token table: v10's 4,000 fp32 steps made `make demo` 757 s on a slow hour;
+    # at 3,600 in bf16 seeds 0-2 met 7, 4 and 5 (16 of 21; fp32 at 4,000: 19 of 21), bf16 at 4,000 met 7 and 3 on
+    # seeds 0 and 1 (docs/demo.md). `--precision fp32 --warmup-steps 4000` is v10 as it was validated
+    warmup_steps: int = 3600
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged
     # over views by +19.8, +11.2 and -3.1 points, taller by -13.0, -2.4 and 0 (docs/demo.md, 2026-12-23)
@@ -76,9 +79,20 @@ def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
 
     config = Path(cfg.model)  # a config file's content, not only its name: an edited file is another model
     content = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else None
-    return {"model": cfg.model, "model_config_sha256": content, "steps": cfg.warmup_steps, "seed": cfg.seed,
-            "objects": cfg.objects, "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects,
-            "recipe": RECIPE}
+    settings = {"model": cfg.model, "model_config_sha256": content, "steps": cfg.warmup_steps, "seed": cfg.seed,
+                "objects": cfg.objects, "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects,
+                "recipe": RECIPE}
+    precision = demo_warmup_precision(cfg)
+    return settings if precision == "fp32" else settings | {"precision": precision}
+
+
+def demo_warmup_precision(cfg: DemoConfig) -> str:
+    """The warm-up's image-tower precision: the demo's --precision resolved for its device (None, what runs
+    recorded before auto, and fp16, which would need loss scaling: fp32). An fp32 warm-up keeps the settings, and
+    so the cached checkpoint, it had before the warm-up had a precision."""
+    from snare_features.producers.warmup import warmup_precision
+
+    return warmup_precision("fp32" if cfg.precision in (None, "fp16") else cfg.precision, cfg.device)
 
 
 def read_warmup_record(path: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
@@ -171,7 +185,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 truth.append(corpus / "objects.json")
             # ground truth is looked up for the warm-up's own objects only: the benchmark's TRAIN objects and the corpus
             warmup = WarmupConfig(cfg.model, tuple(sources), checkpoint, steps=cfg.warmup_steps, seed=cfg.seed,
-                                  truth=tuple(truth), device=cfg.device)
+                                  truth=tuple(truth), device=cfg.device, precision=demo_warmup_precision(cfg))
             contrastive_warmup(warmup, progress=cfg.progress)
             redone.append("warm-up")
             encoder_record = warmup_record(warmup)

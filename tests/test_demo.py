@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import SMALL_MAGIC, snare_feat_here
 
 from magic_model.demo import DemoConfig, run_demo
@@ -173,3 +174,21 @@ def test_an_edited_model_config_file_is_another_warm_up(tmp_path: Path) -> None:
     after = warmup_settings(DemoConfig(out=tmp_path / "demo", model=str(config)))
     assert before != after and before["model"] == after["model"]
     assert warmup_settings(DemoConfig(out=tmp_path / "demo", model="ViT-B-32"))["model_config_sha256"] is None
+
+
+def test_the_warm_ups_precision_is_part_of_its_settings_only_when_it_is_not_fp32(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The demo's --precision applies to its warm-up's image tower: a bf16 warm-up is another checkpoint, while
+    an fp32 one keeps the settings (and so the cached checkpoint) it had before the warm-up had a precision;
+    fp16 and None (runs recorded before auto) warm up in fp32."""
+    from magic_model.demo import demo_warmup_precision, warmup_settings
+    from snare_features import devices
+
+    monkeypatch.setattr(devices, "cpu_flags", lambda: {"avx512f", "avx512_bf16"})
+    auto = DemoConfig(out=tmp_path / "demo", device="cpu")
+    assert demo_warmup_precision(auto) == "bf16" and warmup_settings(auto)["precision"] == "bf16"
+    for precision in ("fp32", "fp16", None):
+        fixed = DemoConfig(out=tmp_path / "demo", device="cpu", precision=precision)
+        assert demo_warmup_precision(fixed) == "fp32" and "precision" not in warmup_settings(fixed)
+    monkeypatch.setattr(devices, "cpu_flags", lambda: {"avx2"})
+    assert "precision" not in warmup_settings(auto)  # auto on a CPU without native bf16: fp32
