@@ -9,7 +9,6 @@ The step is the warm-up's (benchmarks/warmup_step.py). Prints each block and the
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import os
@@ -22,18 +21,10 @@ import torch
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--blocks", type=int, default=6, help="blocks of steps per setting")
-    parser.add_argument("--steps", type=int, default=8, help="steps per block")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (the replicas split them)")
-    args = parser.parse_args()
-
-    from snare_features import runtime
-
-    runtime.quiet_openmp()  # what the console script runs with (OMP_WAIT_POLICY=PASSIVE), before torch loads OpenMP
-    torch.set_num_threads(args.threads)
     sys.path.insert(0, str(Path(__file__).parent))
-    from warmup_step import demo_inputs, warmup_steps
+    from warmup_step import block_options, demo_inputs, warmup_steps
+
+    args = block_options(__doc__, blocks=6, steps=8)
 
     def block(n: int) -> float:
         inputs, optimizer = setups[n]

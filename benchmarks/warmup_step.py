@@ -7,6 +7,7 @@ not depend on what they show.
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -17,6 +18,21 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCH = 32  # descriptions a step (WarmupConfig.batch_size)
+
+
+def block_options(doc: str, blocks: int, steps: int) -> argparse.Namespace:
+    """The options of the benchmarks that alternate blocks of warm-up steps (--blocks, --steps, --threads), with
+    OpenMP's wait policy and torch's threads set as the console script sets them."""
+    from snare_features import runtime
+
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("--blocks", type=int, default=blocks, help="blocks of steps per setting")
+    parser.add_argument("--steps", type=int, default=steps, help="steps per block")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the replicas split them)")
+    args = parser.parse_args()
+    runtime.quiet_openmp()  # OMP_WAIT_POLICY=PASSIVE, before OpenMP's first parallel region
+    torch.set_num_threads(args.threads)
+    return args
 
 
 @dataclass
