@@ -2,14 +2,15 @@
 
 Why: open_clip's token table has 49,408 rows and the demo's descriptions use a few hundred. On a CPU every step
 filled a dense 49,408-row gradient per replica (9 ms of a replica's ~100 ms), summed it across the replicas, and
-AdamW and the replicas' sync walked all of it: the demo's warm-up ran 6.7 steps/s against 5.7 with the full table
-(300 steps each, alternated, 2 cores, 2026-12-24; ``benchmarks/warmup_speed.py`` times the step).
+AdamW and the replicas' sync walked all of it: the step is 1.08-1.11x cheaper without it
+(``benchmarks/warmup_speed.py``, 2 cores, 2026-12-24), within the noise of whole 300-step warm-ups (docs/demo.md).
 
 The result is the same to the bit, not just close: the used rows see the same lookups, gradients and AdamW
 updates in a smaller tensor (all element-wise), and a row no description uses gets a zero gradient, so AdamW only
 decays it, ``row *= 1 - lr * weight_decay`` once a step, which ``restore`` replays with the steps' learning rates
-(checked against fused AdamW in ``tests/test_vocabulary.py``). Token ids are mapped to their rank among the used
-ids, an order-keeping map, so argmax pooling (the end-of-text token has the highest id) picks the same position.
+(a compact and a full warm-up compared tensor by tensor in ``tests/test_probe.py``). Token ids are mapped to
+their rank among the used ids, an order-keeping map, so argmax pooling (the end-of-text token has the highest id)
+picks the same position.
 """
 
 from __future__ import annotations

@@ -127,7 +127,7 @@ class WarmupConfig:
     # torch thread each: a step 1.16-1.26x faster than one replica on two torch threads (2 cores, paired)
     replicas: int = 2
     # on a CPU, the text tower trains a token table of the rows the descriptions use, and the full table is put
-    # back at the end: the same weights to the bit, a step about a tenth faster (producers/vocabulary.py). Off:
+    # back at the end: the same weights to the bit, a step 1.08-1.11x cheaper (producers/vocabulary.py). Off:
     # only for the test that checks the two agree
     compact_vocabulary: bool = True
     # the image tower's autocast: fp32 (none), bf16, or auto (bf16 where the device computes it natively, else fp32:
@@ -401,6 +401,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     shares, share_rows, unshare = share_layout(batch_size, cfg.replicas)
     unshare = unshare.to(device)
     learning_rates: list[float] = []  # each step's, for the token rows no description uses (vocabulary.py)
+    encode = partial(encode_share, precision=precision)
     with Replicas(model, len(shares), threads=device.type == "cpu") as replicas:
         bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
         for _ in bar:
@@ -417,7 +418,6 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
             batch = images[rows, views]
             batch = augment_views(batch, rng) if cfg.augment else batch
-            encode = partial(encode_share, precision=precision)
             outputs = replicas.forward(encode, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
                                                 for k, share in enumerate(shares)])
             raw = torch.cat([image for image, _ in outputs])[unshare]
