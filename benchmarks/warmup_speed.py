@@ -1,7 +1,9 @@
-"""The demo encoder's warm-up step three ways, side by side in one process (blocks of steps alternate, so all see
+"""The demo encoder's warm-up step four ways, side by side in one process (blocks of steps alternate, so all see
 the same machine): the full 49,408-row token table in fp32 (the warm-up before 2026-12-24), the table of the rows
-the descriptions use (producers/vocabulary.py: the same weights to the bit), and that with the image tower under
-bf16 autocast (WarmupConfig.precision, what ``--precision auto`` gives on a CPU with native bf16).
+the descriptions use (producers/vocabulary.py: the same weights to the bit), that with open_clip's image tower
+under bf16 autocast (2026-12-24), and the bf16 tower a warm-up runs now (WarmupConfig.precision bf16, what
+``--precision auto`` gives on a CPU with native bf16): the attention pool for its first token, in fp32
+(producers/pooling.py), not open_clip's pool in bf16, whose flash attention back-propagates 10x slower than in fp32.
 
     python benchmarks/warmup_speed.py [--blocks 8] [--steps 10] [--threads 2]
 
@@ -23,7 +25,15 @@ from pathlib import Path
 import torch
 
 SETTINGS = {"full": "full token table, fp32", "compact": "compact token table, fp32",
-            "compact-bf16": "compact token table, image tower bf16"}
+            "open-clip-bf16": "compact token table, open_clip's tower under bf16 autocast (2026-12-24)",
+            "compact-bf16": "compact token table, bf16 tower, first-token pool in fp32 (the warm-up's)"}
+
+
+def open_clip_bf16(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A share as the bf16 warm-up of 2026-12-24 encoded it: open_clip's whole image tower under autocast."""
+    with torch.autocast(views.device.type, dtype=torch.bfloat16):
+        image = model.encode_image(views.contiguous(memory_format=torch.channels_last))
+    return image.float(), model.encode_text(tokens, normalize=True)
 
 
 def main() -> None:
@@ -42,7 +52,8 @@ def main() -> None:
         if name != "full":
             vocabulary = CompactVocabulary(inputs.model, inputs.tokens)
             inputs = dataclasses.replace(inputs, tokens=vocabulary.remap(inputs.tokens))
-        encode = functools.partial(warmup.encode_share, precision="bf16" if name.endswith("bf16") else "fp32")
+        encode = open_clip_bf16 if name == "open-clip-bf16" else \
+            functools.partial(warmup.encode_share, precision="bf16" if name.endswith("bf16") else "fp32")
         setups[name] = (inputs, torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True), encode)
     plain = warmup.encode_share
 

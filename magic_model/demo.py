@@ -42,7 +42,9 @@ class DemoConfig:
     # (docs/demo.md). 3,600 since 2026-12-24 with the image tower in bf16 where the CPU computes it natively
     # (--precision auto) and the compact token table: v10's 4,000 fp32 steps made `make demo` 757 s on a slow hour;
     # at 3,600 in bf16 seeds 0-2 met 7, 4 and 5 (16 of 21; fp32 at 4,000: 19 of 21), bf16 at 4,000 met 7 and 3 on
-    # seeds 0 and 1 (docs/demo.md). `--precision fp32 --warmup-steps 4000` is v10 as it was validated
+    # seeds 0 and 1 (docs/demo.md). `--precision fp32 --warmup-steps 4000` is v10 as it was validated. Since
+    # 2026-12-25 the bf16 tower's attention pool is computed for its first token, in fp32 (producers/pooling.py), a
+    # step 1.2x cheaper again: at 3,600 seeds 0-2 met 6, 6 and 5 (17 of 21; seed 0's colour 94.8, one object short)
     warmup_steps: int = 3600
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged
@@ -75,7 +77,7 @@ def labelled_test_file(folds: Path) -> Path:
 def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
     """What the warm-up checkpoint depends on (its recipe included); a checkpoint made with other settings is
     trained again."""
-    from snare_features.producers.warmup import RECIPE
+    from snare_features.producers.warmup import BF16_TOWER, RECIPE
 
     config = Path(cfg.model)  # a config file's content, not only its name: an edited file is another model
     content = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else None
@@ -83,7 +85,7 @@ def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
                 "objects": cfg.objects, "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects,
                 "recipe": RECIPE}
     precision = demo_warmup_precision(cfg)
-    return settings if precision == "fp32" else settings | {"precision": precision}
+    return settings if precision == "fp32" else settings | {"precision": precision, "image_tower": BF16_TOWER}
 
 
 def demo_warmup_precision(cfg: DemoConfig) -> str:

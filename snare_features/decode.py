@@ -19,6 +19,7 @@ import queue
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -269,6 +270,23 @@ def decode_object(source: ViewSource, object_id: str, preprocess: Transform) -> 
     sizes = preprocess_sizes(preprocess)
     views = [preprocess(load_rgb(path, source.max_pixels, sizes)) for path in source.view_paths(object_id)]
     return torch.from_numpy(np.stack([v.numpy() for v in views]))  # numpy: no torch op in a decoding thread
+
+
+def decode_objects(items: Sequence[tuple[ViewSource, str]], preprocess: Transform, threads: int) -> torch.Tensor:
+    """Every view of every (source, object id) as one (objects, views, 3, H, W) tensor, for a job that keeps them
+    all in memory (the encoder's warm-up): allocated once and filled by ``threads`` threads (PIL and numpy release
+    the GIL; the copies are numpy's, no torch op in a thread), not stacked from a list, which held each view twice
+    (0.8 GB of float32 views for the demo's warm-up). A bad view raises its BadInputError."""
+    first = decode_object(*items[0], preprocess).numpy()
+    out = np.empty((len(items), *first.shape), dtype=first.dtype)
+    out[0] = first
+
+    def fill(i: int) -> None:
+        out[i] = decode_object(*items[i], preprocess).numpy()
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        list(pool.map(fill, range(1, len(items))))
+    return torch.from_numpy(out)
 
 
 def _decode_item(source: ViewSource, object_id: str, preprocess: Transform,

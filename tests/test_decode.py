@@ -26,6 +26,7 @@ from snare_features.decode import (
     ObjectViews,
     Uint8Preprocess,
     decode_object,
+    decode_objects,
     iter_decoded,
     split_preprocess,
 )
@@ -188,6 +189,19 @@ def test_thread_and_float_fallback_still_decode(tiny, shots):
     assert decoded[0][1].dtype == torch.float32 and decoded[0][1].shape == (8, 3, 64, 64)
     torch.testing.assert_close(tiny.decode_transform.normalise(decode_object(source, IDS[0], tiny.decode_transform)),
                                decoded[0][1], rtol=0, atol=1e-6)
+
+
+def test_decoding_every_object_at_once_fills_one_tensor_as_each_decodes_alone(tiny, shots):
+    """decode_objects (the warm-up keeps every view in memory) gives each object's views as decode_object does,
+    in order, uint8 or float32 alike, from several threads; a bad view is its BadInputError."""
+    source = ViewSource(shots)
+    good = [i for i in IDS if i != IDS[2]]
+    for transform in (tiny.decode_transform, tiny.preprocess):
+        views = decode_objects([(source, i) for i in good], transform, threads=3)
+        want = torch.stack([decode_object(source, i, transform) for i in good])
+        assert views.dtype == want.dtype and torch.equal(views, want)
+    with pytest.raises(BadInputError, match=f"{IDS[2]}-9.png"):
+        decode_objects([(source, i) for i in IDS], tiny.decode_transform, threads=2)
 
 
 @pytest.mark.timeout(180)

@@ -372,10 +372,13 @@ def test_the_same_warm_up_gives_the_same_encoder_whatever_torchs_global_generato
     assert [n for n in weights[0] if not torch.equal(weights[0][n], weights[1][n])] == []
 
 
-def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_other(tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_other(
+        tmp_path: Path, precision: str) -> None:
     """The warm-up steps its batch in two shares on two replicas (producers/replicas.py): with two torch threads
     they run in two threads of one torch thread each, with one torch thread one after the other. The math is the
-    same, and so are the kernels (one thread each), so the weights are too."""
+    same, and so are the kernels (one thread each; in bf16 the attention kernel chosen once for the whole loop), so
+    the weights are too."""
     from conftest import unrendered_benchmark
 
     bench = unrendered_benchmark(tmp_path / "bench")
@@ -383,7 +386,7 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            weights.append(short_warmup(bench, tmp_path / f"w{threads}.pt", steps=3))
+            weights.append(short_warmup(bench, tmp_path / f"w{threads}.pt", steps=3, precision=precision))
             after.append(torch.get_num_threads())
     finally:
         torch.set_num_threads(1)  # the module's (one_torch_thread)
@@ -497,10 +500,42 @@ def test_the_warm_ups_precision_is_resolved_for_its_device_recorded_and_trains_t
     assert warmup_precision("auto", "cpu") == "bf16" and warmup_precision("fp32", "cpu") == "fp32"
     with pytest.raises(BadInputError, match="fp16"):
         warmup_precision("fp16", "cpu")
-    assert warmup_record(WarmupConfig("m", (), Path("w.pt"), precision="auto"))["precision"] == "bf16"
-    assert warmup_record(WarmupConfig("m", (), Path("w.pt")))["precision"] == "fp32"  # the default
+    bf16_record = warmup_record(WarmupConfig("m", (), Path("w.pt"), precision="auto"))
+    assert bf16_record["precision"] == "bf16" and "first token in fp32" in bf16_record["image_tower"]
+    fp32_record = warmup_record(WarmupConfig("m", (), Path("w.pt")))  # the default
+    assert fp32_record["precision"] == "fp32" and fp32_record["image_tower"] == "open_clip's forward in fp32"
     bench = unrendered_benchmark(tmp_path / "bench")
     fp32 = short_warmup(bench, tmp_path / "fp32.pt", steps=2)
     bf16 = short_warmup(bench, tmp_path / "bf16.pt", steps=2, precision="bf16")
     assert all(t.dtype == fp32[n].dtype for n, t in bf16.items())
     assert not torch.equal(fp32["visual.conv1.weight"], bf16["visual.conv1.weight"])
+
+
+def test_the_warm_ups_first_token_attention_pool_is_open_clips_pool_in_output_and_gradients() -> None:
+    """The warm-up's image tower computes open_clip's attention pool for the one token it returns, keys and values
+    folded into its query (producers/pooling.py): the same image embedding and the same gradients as open_clip's
+    module, except for the key bias, which softmax cancels (open_clip's gets a gradient of rounding noise only)."""
+    from snare_features.encoders import EncoderSpec, load_encoder
+    from snare_features.producers import pooling
+
+    model = load_encoder(EncoderSpec(model=str(DEMO_CONFIG), pretrained="none")).model.train()
+    assert pooling.applies(model)
+    views = torch.rand(6, 3, 96, 96, generator=torch.Generator().manual_seed(0))
+    grads = []
+    for encode in (lambda v: model.encode_image(v), lambda v: pooling.encode_views(model, v)):
+        model.zero_grad()
+        image = encode(views)
+        (image * torch.linspace(-1, 1, image.shape[1])).sum().backward()
+        grads.append((image.detach(), {n: torch.zeros_like(p) if p.grad is None else p.grad.clone()
+                                     for n, p in model.visual.named_parameters()}))
+    (ours, ours_grad), (theirs, theirs_grad) = grads[1], grads[0]
+    torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-5)
+    assert ours_grad["attnpool.k_proj.bias"].abs().max() == 0 and theirs_grad["attnpool.k_proj.bias"].abs().max() < 1e-6
+    for name in theirs_grad:
+        if name != "attnpool.k_proj.bias":
+            torch.testing.assert_close(ours_grad[name], theirs_grad[name], rtol=1e-3, atol=1e-5, msg=name)
+    from conftest import TINY_CONFIG  # a ViT tower: open_clip's own forward
+    vit = load_encoder(EncoderSpec(model=str(TINY_CONFIG), pretrained="none")).model.eval()
+    small = torch.rand(2, 3, vit.visual.image_size[0], vit.visual.image_size[1])
+    with torch.no_grad():
+        assert not pooling.applies(vit) and torch.equal(pooling.encode_views(vit, small), vit.encode_image(small))

@@ -32,6 +32,9 @@ class Replicas:
             raise ValueError(f"replicas must be at least 1 (got {n})")
         self.models = [model, *(copy.deepcopy(model) for _ in range(n - 1))]
         self.n = n
+        # listed once: walking the modules for them twice a step cost 3-9 ms of a 100-150 ms warm-up step
+        self._parameters = [list(m.parameters()) for m in self.models]
+        self._statistics = [[b for b in m.buffers() if b.is_floating_point()] for m in self.models]
         self._torch_threads = torch.get_num_threads()
         self._pool = ThreadPoolExecutor(max_workers=n) if threads and n > 1 and self._torch_threads > 1 else None
         self._outputs: list[Sequence[torch.Tensor]] = []
@@ -72,11 +75,15 @@ class Replicas:
 
         self._each(share)
         self._outputs, self._leaves = [], []
-        first = list(self.models[0].parameters())
-        for other in self.models[1:]:
-            for p, q in zip(first, other.parameters(), strict=True):
+        first = self._parameters[0]
+        for other in self._parameters[1:]:
+            both = [(p, q) for p, q in zip(first, other, strict=True) if q.grad is not None and p.grad is not None]
+            if both:  # one kernel launch for all of them, the same sums
+                torch._foreach_add_([p.grad for p, _ in both], [q.grad for _, q in both])
+            for p, q in zip(first, other, strict=True):
                 if q.grad is not None:
-                    p.grad = q.grad if p.grad is None else p.grad.add_(q.grad)
+                    if p.grad is None:
+                        p.grad = q.grad
                     q.grad = None
 
     @torch.no_grad()
@@ -85,11 +92,9 @@ class Replicas:
         statistics (BatchNorm's mean and variance; integer buffers such as its batch count are equal already)."""
         if self.n == 1:
             return
-        for p, *others in zip(*(m.parameters() for m in self.models), strict=True):
-            for q in others:
-                q.copy_(p)
-        for buffers in zip(*(m.buffers() for m in self.models), strict=True):
-            if buffers[0].is_floating_point():
-                mean = torch.stack(buffers).mean(0)
-                for b in buffers:
-                    b.copy_(mean)
+        for others in self._parameters[1:]:
+            torch._foreach_copy_(others, self._parameters[0])
+        for buffers in zip(*self._statistics, strict=True):
+            mean = torch.stack(buffers).mean(0)
+            for b in buffers:
+                b.copy_(mean)

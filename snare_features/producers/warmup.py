@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -33,21 +34,28 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from snare_features.decode import Uint8Preprocess, decode_objects
 from snare_features.devices import resolve_device, resolve_precision
 from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
+from snare_features.producers.pooling import encode_views
 from snare_features.producers.replicas import Replicas
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.producers.vocabulary import CompactVocabulary
-from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations, load_rgb
+from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations
 
 RECIPE = ("stand-in v10: contrastive, same-view hard negatives, view-matched one-sided, sticker and count "
           "descriptions, ground-truth heads x10 with the sticker's visibility and the count regressed by one unit "
           "(x0.3), the count taught from the views that show it, the one-sided part's visibility head x3, the "
           "part-present head x2, the proportions regressed by one unit of two outputs (x1); the heads drawn from "
           "the warm-up's seed; the batch in two shares on two replicas, BatchNorm per share")
+# how a bf16 warm-up computes its image tower (since 2026-12-25; before, open_clip's forward under autocast, the
+# pool in bf16 on torch's flash attention, which back-propagates 10x slower in bf16 than in fp32 on a CPU): part of
+# the demo's checkpoint settings and of the record, so a checkpoint of the older bf16 tower is trained again
+BF16_TOWER = ("stem and stages under bf16 autocast, the attention pool for its first token in fp32 "
+              "(producers/pooling.py)")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 # the heads a configuration can weigh within the heads' mean, in words for the encoder's record
@@ -178,7 +186,9 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "size_weight": cfg.size_weight,
             "kind_weights": [list(kw) for kw in cfg.kind_weights],
             "replicas": cfg.replicas,
-            "device": str(resolve_device(cfg.device)), "precision": warmup_precision(cfg.precision, cfg.device),
+            "device": str(resolve_device(cfg.device)), "precision": (precision := warmup_precision(cfg.precision,
+                                                                                                  cfg.device)),
+            "image_tower": BF16_TOWER if precision == "bf16" else "open_clip's forward in fp32",
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
 
@@ -329,11 +339,13 @@ def warmup_precision(precision: str, device: str) -> str:
 def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor,
                  precision: str = "fp32") -> tuple[torch.Tensor, ...]:
     """A share of a warm-up step on its replica: its views' raw image embeddings (fp32, whatever the tower's
-    autocast), its descriptions' normalised text embeddings. Autocast is per thread: entered here, in the
-    replica's own thread."""
-    with torch.autocast(views.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-        image = model.encode_image(views.contiguous(memory_format=torch.channels_last))
-    return image.float(), model.encode_text(tokens, normalize=True)
+    autocast), its descriptions' normalised text embeddings. Autocast is per thread: entered (by encode_views)
+    in the replica's own thread. In bf16 (another draw of the recipe anyway) a ModifiedResNet's attention pool is
+    computed for the one token it returns, in fp32 (producers/pooling.py: the same math); fp32 runs open_clip's
+    forward as stand-in v10 was validated."""
+    views = views.contiguous(memory_format=torch.channels_last)
+    image = encode_views(model, views, bf16=True) if precision == "bf16" else model.encode_image(views)
+    return image, model.encode_text(tokens, normalize=True)
 
 
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
@@ -361,8 +373,11 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     objects = list(dict.fromkeys(targets + distractors))
     row = {o: i for i, o in enumerate(objects)}
     sources = {s: ViewSource(s, cfg.views) for s, _ in cfg.sources}
-    images = torch.stack([torch.stack([encoder.preprocess(load_rgb(p)) for p in sources[s].view_paths(o)])
-                          for s, o in objects])  # (objects, views, 3, H, W): decoded once
+    # (objects, views, 3, H, W), decoded once: uint8 where the preprocess splits at ToTensor (a quarter of float32's
+    # memory: 0.2 GB for the demo), each step's batch normalised as the preprocess does (the same values)
+    decode = encoder.decode_transform
+    split = decode if isinstance(decode, Uint8Preprocess) else None
+    images = decode_objects([(sources[s], o) for s, o in objects], decode, threads=os.cpu_count() or 1)
     tokens = encoder.tokenizer(texts)
     vocabulary = None
     if cfg.compact_vocabulary and device.type == "cpu" and CompactVocabulary.applies(model):
@@ -417,6 +432,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             rows = torch.cat([target_rows[pick], distractor_rows[pick]])
             views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
             batch = images[rows, views]
+            batch = split.normalise(batch) if split is not None else batch
             batch = augment_views(batch, rng) if cfg.augment else batch
             outputs = replicas.forward(encode, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
                                                 for k, share in enumerate(shares)])
@@ -452,7 +468,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             optimizer.step()
             replicas.sync()
             schedule.step()
-            bar.set_postfix(loss=f"{loss.item():.3f}")
+            bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)  # drawn at the bar's own pace
     if vocabulary is not None:
         vocabulary.restore(learning_rates, cfg.weight_decay)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
