@@ -20,7 +20,8 @@ demo: bootstrap
 # Its stand-in is not held to the demo's 10 minutes: the ResNet of width 16 (the demo's width 12 at 2,000 steps read
 # the exact count at 66.5 and taller at 87.3 on this benchmark: docs/study.md), and the demo's 4,000 warm-up steps
 # since stand-in v10 (2,200 before), in fp32 as v10 was validated on this benchmark (the demo's default since
-# 2026-12-24, 3,600 steps with the image tower in bf16 where the CPU has it, is cut for the 10 minutes; this is not).
+# 2026-12-24, the image tower in bf16 where the CPU has it with its attention pool for its first token, is another
+# draw; this is v10 as validated).
 STUDY_OUT := demo_out/study-800
 STUDY_DATA := $(STUDY_OUT)/benchmark/folds
 study: bootstrap

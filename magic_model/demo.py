@@ -44,8 +44,9 @@ class DemoConfig:
     # at 3,600 in bf16 seeds 0-2 met 7, 4 and 5 (16 of 21; fp32 at 4,000: 19 of 21), bf16 at 4,000 met 7 and 3 on
     # seeds 0 and 1 (docs/demo.md). `--precision fp32 --warmup-steps 4000` is v10 as it was validated. Since
     # 2026-12-25 the bf16 tower's attention pool is computed for its first token, in fp32 (producers/pooling.py), a
-    # step 1.2x cheaper again: at 3,600 seeds 0-2 met 6, 6 and 5 (17 of 21; seed 0's colour 94.8, one object short)
-    warmup_steps: int = 3600
+    # step 1.2x cheaper again, which pays for 4,000 steps: seeds 0-2 met 7, 5 and 6 (18 of 21), at 3,600 6, 6 and 5
+    # (17; seed 0's colour 94.8, one object short)
+    warmup_steps: int = 4000
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged
     # over views by +19.8, +11.2 and -3.1 points, taller by -13.0, -2.4 and 0 (docs/demo.md, 2026-12-23)

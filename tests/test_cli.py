@@ -25,7 +25,7 @@ def test_help_shows_the_defaults() -> None:
         assert shown in text, shown
     demo = snare_feat("demo", "--help")
     text = " ".join(demo.stdout.split())
-    for shown in ("[default: 320", "[default: 12", "[default: 3600", "[default: 0]", "[default: demo_out]",
+    for shown in ("[default: 320", "[default: 12", "[default: 4000", "[default: 0]", "[default: demo_out]",
                   "[default: 96", "[default: 600"):
         assert shown in text, shown
 
