@@ -539,3 +539,19 @@ def test_the_warm_ups_first_token_attention_pool_is_open_clips_pool_in_output_an
     small = torch.rand(2, 3, vit.visual.image_size[0], vit.visual.image_size[1])
     with torch.no_grad():
         assert not pooling.applies(vit) and torch.equal(pooling.encode_views(vit, small), vit.encode_image(small))
+
+
+def test_a_warm_up_with_no_labelled_pair_says_which_files_it_read(tmp_path: Path) -> None:
+    """The hidden-label test split has no answers: a warm-up on it alone has nothing to learn from, and says so
+    with the file it read, before decoding a view (it stopped inside torch.stack, naming nothing)."""
+    from conftest import unrendered_benchmark
+
+    from snare_features.errors import BadInputError
+    from snare_features.producers.warmup import WarmupConfig, contrastive_warmup
+
+    bench = unrendered_benchmark(tmp_path / "bench")
+    cfg = WarmupConfig(str(DEMO_CONFIG), ((bench / "screenshots", bench / "folds" / "test.json"),),
+                       tmp_path / "w.pt", steps=1)
+    with pytest.raises(BadInputError, match=r"test\.json: no annotation with an answer"):
+        contrastive_warmup(cfg, progress=False)
+    assert not cfg.out.exists()

@@ -1,9 +1,10 @@
 """The image tower's forward for the warm-up, with open_clip's attention pool computed for the one query it returns.
 
 Why: open_clip's ``AttentionPool2d`` (the ModifiedResNet's head) projects queries, keys and values for all of the
-map's tokens (its mean and each position: 10 at the demo's 96 px) and returns the first token's output alone. For
-the demo's encoder those projections (384 x 384, on 32 images x 10 tokens a replica) were about a fifth of a bf16
-warm-up step's image tower. The first token's output needs only its own query, and keys and values fold into it:
+map's tokens (its mean and each position: 10 at the demo's 96 px) and returns the first token's output alone, and
+on a CPU torch's flash attention back-propagates it 10x slower in bf16 than in fp32 (13.0 against 1.3 ms for a
+replica's 32 images, 6 heads, one thread). In a bf16 warm-up the pool took 14-22 ms of a replica's 70-110 ms. The
+first token's output needs only its own query, and keys and values fold into it:
 
 - score of token l in head h: ``q_h . (W_k,h x_l + b_k,h) = (W_k,h^T q_h) . x_l + q_h . b_k,h``; the last term is the
   same for every token, so softmax removes it (b_k has no effect on the output, and gets no gradient here);

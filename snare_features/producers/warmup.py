@@ -370,6 +370,9 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
         kinds += [k for _, k in chosen]
         targets += [(Path(screenshots), a.objects[a.ans]) for a, _ in chosen]
         distractors += [(Path(screenshots), a.objects[1 - a.ans]) for a, _ in chosen]
+    if not texts:
+        raise BadInputError(f"{', '.join(str(a) for _, a in cfg.sources) or 'no annotation files'}: no annotation "
+                            "with an answer and two objects to warm the encoder up on")
     objects = list(dict.fromkeys(targets + distractors))
     row = {o: i for i, o in enumerate(objects)}
     sources = {s: ViewSource(s, cfg.views) for s, _ in cfg.sources}
@@ -377,7 +380,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     # memory: 0.2 GB for the demo), each step's batch normalised as the preprocess does (the same values)
     decode = encoder.decode_transform
     split = decode if isinstance(decode, Uint8Preprocess) else None
-    images = decode_objects([(sources[s], o) for s, o in objects], decode, threads=os.cpu_count() or 1)
+    images = decode_objects([(sources[s], o) for s, o in objects], decode, threads=min(8, os.cpu_count() or 1))
     tokens = encoder.tokenizer(texts)
     vocabulary = None
     if cfg.compact_vocabulary and device.type == "cpu" and CompactVocabulary.applies(model):
