@@ -39,13 +39,10 @@ class DemoConfig:
     # part from the views that show it (70.5 against 81.9 at 2,200), width 12 steps 1.3x faster (docs/demo.md).
     # 4,000 since stand-in v10 (with the proportions head): seeds 0 and 1 met 7 and 6 of the probe's 7 thresholds
     # against v9's 5 and 3 at 2,000 (seed 2: 6 and 6), on an AVX-512 CPU where the warm-up ran 6-10 steps/s by the hour
-    # (docs/demo.md). 3,600 since 2026-12-24 with the image tower in bf16 where the CPU computes it natively
-    # (--precision auto) and the compact token table: v10's 4,000 fp32 steps made `make demo` 757 s on a slow hour;
-    # at 3,600 in bf16 seeds 0-2 met 7, 4 and 5 (16 of 21; fp32 at 4,000: 19 of 21), bf16 at 4,000 met 7 and 3 on
-    # seeds 0 and 1 (docs/demo.md). `--precision fp32 --warmup-steps 4000` is v10 as it was validated. Since
-    # 2026-12-25 the bf16 tower's attention pool is computed for its first token, in fp32 (producers/pooling.py), a
-    # step 1.2x cheaper again, which pays for 4,000 steps: seeds 0-2 met 7, 5 and 6 (18 of 21), at 3,600 6, 6 and 5
-    # (17; seed 0's colour 94.8, one object short)
+    # (docs/demo.md). Where the CPU computes bf16 natively (--precision auto) the image tower warms up in bf16 with
+    # its attention pool for its first token in fp32 (producers/pooling.py): seeds 0-2 met 7, 5 and 6 (18 of 21;
+    # v10 in fp32 19), at 3,600 steps 6, 6 and 5 (seed 0's colour one object short). `--precision fp32` is v10 as
+    # it was validated
     warmup_steps: int = 4000
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged

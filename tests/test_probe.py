@@ -377,8 +377,7 @@ def test_the_warm_ups_shares_give_the_same_encoder_in_threads_as_one_after_the_o
         tmp_path: Path, precision: str) -> None:
     """The warm-up steps its batch in two shares on two replicas (producers/replicas.py): with two torch threads
     they run in two threads of one torch thread each, with one torch thread one after the other. The math is the
-    same, and so are the kernels (one thread each; in bf16 the attention kernel chosen once for the whole loop), so
-    the weights are too."""
+    same, and so are the kernels (one thread each), so the weights are too, in fp32 and in bf16."""
     from conftest import unrendered_benchmark
 
     bench = unrendered_benchmark(tmp_path / "bench")
@@ -515,6 +514,8 @@ def test_the_warm_ups_first_token_attention_pool_is_open_clips_pool_in_output_an
     """The warm-up's image tower computes open_clip's attention pool for the one token it returns, keys and values
     folded into its query (producers/pooling.py): the same image embedding and the same gradients as open_clip's
     module, except for the key bias, which softmax cancels (open_clip's gets a gradient of rounding noise only)."""
+    from conftest import TINY_CONFIG
+
     from snare_features.encoders import EncoderSpec, load_encoder
     from snare_features.producers import pooling
 
@@ -534,10 +535,9 @@ def test_the_warm_ups_first_token_attention_pool_is_open_clips_pool_in_output_an
     for name in theirs_grad:
         if name != "attnpool.k_proj.bias":
             torch.testing.assert_close(ours_grad[name], theirs_grad[name], rtol=1e-3, atol=1e-5, msg=name)
-    from conftest import TINY_CONFIG  # a ViT tower: open_clip's own forward
     vit = load_encoder(EncoderSpec(model=str(TINY_CONFIG), pretrained="none")).model.eval()
     small = torch.rand(2, 3, vit.visual.image_size[0], vit.visual.image_size[1])
-    with torch.no_grad():
+    with torch.no_grad():  # a ViT tower: open_clip's own forward
         assert not pooling.applies(vit) and torch.equal(pooling.encode_views(vit, small), vit.encode_image(small))
 
 

@@ -77,14 +77,14 @@ class Replicas:
         self._outputs, self._leaves = [], []
         first = self._parameters[0]
         for other in self._parameters[1:]:
-            both = [(p, q) for p, q in zip(first, other, strict=True) if q.grad is not None and p.grad is not None]
-            if both:  # one kernel launch for all of them, the same sums
-                torch._foreach_add_([p.grad for p, _ in both], [q.grad for _, q in both])
-            for p, q in zip(first, other, strict=True):
-                if q.grad is not None:
-                    if p.grad is None:
-                        p.grad = q.grad
-                    q.grad = None
+            pairs = [(p, q) for p, q in zip(first, other, strict=True) if q.grad is not None]
+            summed = [(p, q) for p, q in pairs if p.grad is not None]
+            if summed:  # one call for all of them, the same sums
+                torch._foreach_add_([p.grad for p, _ in summed], [q.grad for _, q in summed])
+            for p, q in pairs:
+                if p.grad is None:
+                    p.grad = q.grad
+                q.grad = None
 
     @torch.no_grad()
     def sync(self) -> None:

@@ -177,6 +177,7 @@ def head_weights(cfg: WarmupConfig) -> dict[str, float]:
 
 def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
     """How the stand-in encoder was trained: what the demo writes beside its checkpoint and reports."""
+    precision = warmup_precision(cfg.precision, cfg.device)
     return {"stand_in": True, "note": "a small open_clip model trained from random init here; not CLIP",
             "recipe": RECIPE, "model": cfg.model, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
             "seed": cfg.seed, "objectives": objectives(cfg), "augment": cfg.augment,
@@ -186,8 +187,7 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "size_weight": cfg.size_weight,
             "kind_weights": [list(kw) for kw in cfg.kind_weights],
             "replicas": cfg.replicas,
-            "device": str(resolve_device(cfg.device)), "precision": (precision := warmup_precision(cfg.precision,
-                                                                                                  cfg.device)),
+            "device": str(resolve_device(cfg.device)), "precision": precision,
             "image_tower": BF16_TOWER if precision == "bf16" else "open_clip's forward in fp32",
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
 
