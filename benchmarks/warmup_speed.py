@@ -1,14 +1,21 @@
-"""The demo encoder's warm-up step four ways, side by side in one process (blocks of steps alternate, so all see
-the same machine): the full 49,408-row token table in fp32 (the warm-up before 2026-12-24), the table of the rows
-the descriptions use (producers/vocabulary.py: the same weights to the bit), that with open_clip's image tower
-under bf16 autocast (2026-12-24), and the bf16 tower a warm-up runs now (WarmupConfig.precision bf16, what
-``--precision auto`` gives on a CPU with native bf16): the attention pool for its first token, in fp32
-(producers/pooling.py), not open_clip's pool in bf16, whose flash attention back-propagates 10x slower than in fp32.
+"""The demo encoder's warm-up step six ways, side by side in one process (blocks of steps alternate, so all see
+the same machine):
+
+- the full 49,408-row token table in fp32 (the warm-up before 2026-12-24);
+- the table of the rows the descriptions use (producers/vocabulary.py: the same weights to the bit);
+- that with open_clip's image tower under bf16 autocast (2026-12-24);
+- the bf16 tower with the attention pool for its first token, in fp32 (producers/pooling.py; 2026-12-25, stop 43);
+- the compact fp32 step as a warm-up runs it now: each replica makes its share's views in its thread
+  (producers/share_views.py) and the ResNet's average pools back-propagate faster (pooling.py), both the same
+  weights to the bit;
+- the bf16 step as a warm-up runs it now (what ``--precision auto`` gives on a CPU with native bf16): that, with
+  the text tower over each share's longest description (producers/text_context.py).
 
     python benchmarks/warmup_speed.py [--blocks 8] [--steps 10] [--threads 2]
 
 The step is the warm-up's (benchmarks/warmup_step.py) on two replicas. Prints each block and the medians, with the
-machine's load.
+machine's load. The benchmark's descriptions are all 16 tokens long (the demo's: 8 on average, 17 at most), so it
+understates what the text tower's cut saves in the demo.
 """
 
 from __future__ import annotations
@@ -24,9 +31,13 @@ from pathlib import Path
 
 import torch
 
-SETTINGS = {"full": "full token table, fp32", "compact": "compact token table, fp32",
-            "open-clip-bf16": "compact token table, open_clip's tower under bf16 autocast (2026-12-24)",
-            "compact-bf16": "compact token table, bf16 tower, first-token pool in fp32 (the warm-up's)"}
+SETTINGS = {"full": "full token table, fp32",
+            "compact": "compact token table, fp32",
+            "open-clip-bf16": "compact, open_clip's tower under bf16 autocast (2026-12-24)",
+            "first-token-bf16": "compact, bf16 tower, first-token pool in fp32 (stop 43)",
+            "fp32-now": "compact, fp32, shares made in their threads, fast pools (the fp32 warm-up's)",
+            "bf16-now": "that in bf16 with the first-token pool and the text cut (the bf16 warm-up's)"}
+NOW = ("fp32-now", "bf16-now")  # the settings as a warm-up runs them today
 
 
 def open_clip_bf16(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -36,6 +47,14 @@ def open_clip_bf16(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Te
     return image.float(), model.encode_text(tokens, normalize=True)
 
 
+def first_token_bf16(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A share as the bf16 warm-up of stop 43 encoded it: the first-token pool, open_clip's text tower."""
+    from snare_features.producers.pooling import encode_views
+
+    image = encode_views(model, views.contiguous(memory_format=torch.channels_last), bf16=True)
+    return image, model.encode_text(tokens, normalize=True)
+
+
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).parent))
     from warmup_step import block_options, demo_inputs, warmup_steps
@@ -43,6 +62,7 @@ def main() -> None:
     args = block_options(__doc__, blocks=8, steps=10)
 
     from snare_features.producers import warmup
+    from snare_features.producers.pooling import fast_average_pools
     from snare_features.producers.vocabulary import CompactVocabulary
 
     base = demo_inputs()
@@ -52,8 +72,10 @@ def main() -> None:
         if name != "full":
             vocabulary = CompactVocabulary(inputs.model, inputs.tokens)
             inputs = dataclasses.replace(inputs, tokens=vocabulary.remap(inputs.tokens))
-        encode = open_clip_bf16 if name == "open-clip-bf16" else \
-            functools.partial(warmup.encode_share, precision="bf16" if name.endswith("bf16") else "fp32")
+        if name in NOW:
+            fast_average_pools(inputs.model)
+        encode = {"open-clip-bf16": open_clip_bf16, "first-token-bf16": first_token_bf16}.get(name) or \
+            functools.partial(warmup.encode_share, precision="bf16" if name.endswith("bf16-now") else "fp32")
         setups[name] = (inputs, torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True), encode)
     plain = warmup.encode_share
 
@@ -61,7 +83,7 @@ def main() -> None:
         inputs, optimizer, encode = setups[name]
         warmup.encode_share = encode  # what warmup_steps looks up
         try:
-            with warmup_steps(inputs, optimizer, 2) as step:
+            with warmup_steps(inputs, optimizer, 2, shares_in_threads=name in NOW) as step:
                 start = time.perf_counter()
                 for _ in range(steps):
                     step()

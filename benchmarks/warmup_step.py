@@ -38,7 +38,8 @@ def block_options(doc: str, blocks: int, steps: int) -> argparse.Namespace:
 @dataclass
 class WarmupInputs:
     model: torch.nn.Module
-    images: torch.Tensor  # 2 * BATCH views: the targets, then the distractors
+    images: torch.Tensor  # (2 * BATCH, 1, 3, H, W) uint8 views, as decoded: the targets, then the distractors
+    normalise: Callable[[torch.Tensor], torch.Tensor]  # uint8 views -> the preprocess's float32
     tokens: torch.Tensor
     loss_fn: torch.nn.Module
 
@@ -54,24 +55,38 @@ def demo_inputs(config: Path = ROOT / "snare_features/configs/demo-clip.json") -
     side = model.visual.image_size
     side = side[0] if isinstance(side, tuple) else side
     tokens = encoder.tokenizer([f"a small red lamp with {i} legs and a knob on its left" for i in range(BATCH)])
-    return WarmupInputs(model, torch.rand(2 * BATCH, 3, side, side), tokens, open_clip.ClipLoss())
+    images = torch.randint(0, 256, (2 * BATCH, 1, 3, side, side), dtype=torch.uint8)
+    return WarmupInputs(model, images, encoder.decode_transform.normalise, tokens, open_clip.ClipLoss())
 
 
 @contextmanager
-def warmup_steps(inputs: WarmupInputs, optimizer: torch.optim.Optimizer, replicas: int,
-                 seed: int = 0) -> Iterator[Callable[[], None]]:
+def warmup_steps(inputs: WarmupInputs, optimizer: torch.optim.Optimizer, replicas: int, seed: int = 0,
+                 shares_in_threads: bool = True) -> Iterator[Callable[[], None]]:
     """A function that runs one step on ``replicas`` replicas (threads on a CPU, torch's threads split among them),
-    valid inside the block."""
+    valid inside the block. Each replica makes its share's views in its thread (producers/share_views.py), or
+    with ``shares_in_threads=False`` the main thread makes the whole batch first (the warm-up until 2026-12-25)."""
     from snare_features.producers.replicas import Replicas
-    from snare_features.producers.warmup import augment_views, encode_share, share_layout
+    from snare_features.producers.share_views import augment_views, draw_shifts, share_views
+    from snare_features.producers.warmup import encode_share, share_layout
 
     shares, rows, unshare = share_layout(BATCH, replicas)
     rng = np.random.default_rng(seed)
+    first_view = torch.zeros(2 * BATCH, dtype=torch.long)
+
+    def made_here(replica: torch.nn.Module, share: torch.Tensor, shifts: object, tokens: torch.Tensor) -> object:
+        return encode_share(replica, share_views(inputs.images, share, first_view[share], shifts, inputs.normalise),
+                            tokens)
+
     with Replicas(inputs.model, replicas, threads=True) as copies:
         def step() -> None:
-            views = augment_views(inputs.images, rng)
-            outputs = copies.forward(encode_share, [(views[r], inputs.tokens[s])
-                                                    for r, s in zip(rows, shares, strict=True)])
+            if shares_in_threads:
+                shifts = draw_shifts(rng, 2 * BATCH)
+                outputs = copies.forward(made_here, [(r, shifts.take(r.numpy()), inputs.tokens[s])
+                                                     for r, s in zip(rows, shares, strict=True)])
+            else:
+                views = augment_views(inputs.normalise(inputs.images[:, 0]), rng)
+                outputs = copies.forward(encode_share, [(views[r], inputs.tokens[s])
+                                                        for r, s in zip(rows, shares, strict=True)])
             image = torch.nn.functional.normalize(torch.cat([o[0] for o in outputs])[unshare], dim=-1)
             text = torch.cat([o[1] for o in outputs])
             loss = inputs.loss_fn(image[:BATCH], text, inputs.model.logit_scale.exp())

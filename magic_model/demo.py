@@ -75,7 +75,7 @@ def labelled_test_file(folds: Path) -> Path:
 def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
     """What the warm-up checkpoint depends on (its recipe included); a checkpoint made with other settings is
     trained again."""
-    from snare_features.producers.warmup import BF16_TOWER, RECIPE
+    from snare_features.producers.warmup import BF16_TEXT, BF16_TOWER, RECIPE
 
     config = Path(cfg.model)  # a config file's content, not only its name: an edited file is another model
     content = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else None
@@ -83,7 +83,8 @@ def warmup_settings(cfg: DemoConfig) -> dict[str, Any]:
                 "objects": cfg.objects, "render_size": cfg.render_size, "pretrain_objects": cfg.pretrain_objects,
                 "recipe": RECIPE}
     precision = demo_warmup_precision(cfg)
-    return settings if precision == "fp32" else settings | {"precision": precision, "image_tower": BF16_TOWER}
+    return settings if precision == "fp32" else settings | {"precision": precision, "image_tower": BF16_TOWER,
+                                                                   "text_tower": BF16_TEXT}
 
 
 def demo_warmup_precision(cfg: DemoConfig) -> str:

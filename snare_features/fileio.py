@@ -38,10 +38,12 @@ def is_temp(name: str) -> bool:
     return name.startswith(".") and TEMP_MARK in name
 
 
-def atomic_write(path: str | Path, data: bytes | Callable[[Path], Any]) -> Path:
+def atomic_write(path: str | Path, data: bytes | Callable[[Path], Any], durable: bool = True) -> Path:
     """Write `data` (bytes, or a function that writes the given temp path) to a temp file in the same
     folder, fsync it, then `os.replace` it over `path`: readers see the old file or the new one. The temp
-    file is removed if writing fails (disk full, Ctrl-C)."""
+    file is removed if writing fails (disk full, Ctrl-C). ``durable=False`` skips the fsync, for files whose
+    readers check that they are whole (a power cut may leave one empty, never a kill: the rename still waits for
+    the write)."""
     path = Path(path)
     tmp = temp_path(path)
     try:
@@ -49,11 +51,13 @@ def atomic_write(path: str | Path, data: bytes | Callable[[Path], Any]) -> Path:
             with open(tmp, "wb") as f:
                 f.write(data)
                 f.flush()
-                os.fsync(f.fileno())
+                if durable:
+                    os.fsync(f.fileno())
         else:
             data(tmp)
-            with open(tmp, "rb") as f:
-                os.fsync(f.fileno())
+            if durable:
+                with open(tmp, "rb") as f:
+                    os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -183,12 +183,13 @@ def test_the_warm_ups_precision_is_part_of_its_settings_only_when_it_is_not_fp32
     fp16 and None (runs recorded before auto) warm up in fp32."""
     from magic_model.demo import demo_warmup_precision, warmup_settings
     from snare_features import devices
-    from snare_features.producers.warmup import BF16_TOWER
+    from snare_features.producers.warmup import BF16_TEXT, BF16_TOWER
 
     monkeypatch.setattr(devices, "cpu_flags", lambda: {"avx512f", "avx512_bf16"})
     auto = DemoConfig(out=tmp_path / "demo", device="cpu")
     assert demo_warmup_precision(auto) == "bf16" and warmup_settings(auto)["precision"] == "bf16"
     assert warmup_settings(auto)["image_tower"] == BF16_TOWER  # a checkpoint of the older bf16 tower is not reused
+    assert warmup_settings(auto)["text_tower"] == BF16_TEXT  # nor one of the text tower over the whole context
     for precision in ("fp32", "fp16", None):
         fixed = DemoConfig(out=tmp_path / "demo", device="cpu", precision=precision)
         assert demo_warmup_precision(fixed) == "fp32" and "precision" not in warmup_settings(fixed)

@@ -213,3 +213,19 @@ def test_an_output_file_that_is_a_folder_is_refused_naming_it(tmp_path: Path) ->
         output_file(tmp_path, "the picture")
     assert output_file(tmp_path / "sub" / "x.png", "the picture") == tmp_path / "sub" / "x.png"
     assert (tmp_path / "sub").is_dir()
+
+
+def test_an_atomic_write_is_fsynced_unless_its_readers_check_it_is_whole(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both kinds of data are fsynced before the rename by default; ``durable=False`` (rendered views, whose
+    ``is_complete`` check catches what a power cut leaves) writes the same file without."""
+    synced: list[int] = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(fileio.os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    for durable, expected in ((True, 2), (False, 0)):
+        synced.clear()
+        fileio.atomic_write(tmp_path / "a.bin", b"abc", durable=durable)
+        fileio.atomic_write(tmp_path / "b.bin", lambda tmp: Path(tmp).write_bytes(b"xyz"), durable=durable)
+        assert len(synced) == expected
+        assert (tmp_path / "a.bin").read_bytes() == b"abc" and (tmp_path / "b.bin").read_bytes() == b"xyz"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "b.bin"]  # no temp file left

@@ -501,8 +501,10 @@ def test_the_warm_ups_precision_is_resolved_for_its_device_recorded_and_trains_t
         warmup_precision("fp16", "cpu")
     bf16_record = warmup_record(WarmupConfig("m", (), Path("w.pt"), precision="auto"))
     assert bf16_record["precision"] == "bf16" and "first token in fp32" in bf16_record["image_tower"]
+    assert "up to the longest one's end of text" in bf16_record["text_tower"]
     fp32_record = warmup_record(WarmupConfig("m", (), Path("w.pt")))  # the default
     assert fp32_record["precision"] == "fp32" and fp32_record["image_tower"] == "open_clip's forward in fp32"
+    assert fp32_record["text_tower"] == "open_clip's forward in fp32 over the whole context"
     bench = unrendered_benchmark(tmp_path / "bench")
     fp32 = short_warmup(bench, tmp_path / "fp32.pt", steps=2)
     bf16 = short_warmup(bench, tmp_path / "bf16.pt", steps=2, precision="bf16")

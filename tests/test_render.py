@@ -147,10 +147,11 @@ def test_incremental_skip_truncated_rerender_and_force(tmp_path: Path) -> None:
     truncated = view_paths(out, "sphere")[7]
     truncated.write_bytes(truncated.read_bytes()[:40])
     view_paths(out, "textured")[13].unlink()
-    assert not is_complete(out, "sphere")
+    view_paths(out, "cone")[3].write_bytes(b"")  # what a power cut can leave of a view not fsynced (write_png)
+    assert not is_complete(out, "sphere") and not is_complete(out, "cone")
     third = render_meshes(meshes, out, size=SIZE, progress=False)
-    assert sorted(third.rendered) == ["sphere", "textured"] and third.skipped == ["cone"]
-    assert is_complete(out, "sphere") and is_complete(out, "textured")
+    assert sorted(third.rendered) == ["cone", "sphere", "textured"] and third.skipped == []
+    assert is_complete(out, "sphere") and is_complete(out, "textured") and is_complete(out, "cone")
     forced = render_meshes(meshes, out, size=SIZE, force=True, progress=False)
     assert sorted(forced.rendered) == ["cone", "sphere", "textured"]
     assert not list(out.rglob("*.tmp"))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from open_clip.modified_resnet import AttentionPool2d, ModifiedResNet
 
 
@@ -64,3 +65,45 @@ def encode_views(model: torch.nn.Module, views: torch.Tensor, bf16: bool = False
         for stage in (visual.layer1, visual.layer2, visual.layer3, visual.layer4):
             x = stage(x)
     return first_token_attention(visual.attnpool, x.float())
+
+
+class _HalvingMean(torch.autograd.Function):
+    """``avg_pool2d(x, 2)`` of a map with even sides; its backward gives each input a quarter of its block's
+    gradient by nearest-neighbour upsampling: what torch's ``avg_pool2d_backward`` computes (a quarter is exact in
+    binary floating point), faster on a channels-last map."""
+
+    @staticmethod
+    def forward(ctx: object, x: torch.Tensor) -> torch.Tensor:
+        return F.avg_pool2d(x, 2)
+
+    @staticmethod
+    def backward(ctx: object, grad: torch.Tensor) -> torch.Tensor:
+        return F.interpolate(grad * 0.25, scale_factor=2, mode="nearest")
+
+
+class FastAvgPool2d(torch.nn.AvgPool2d):
+    """``nn.AvgPool2d`` with the same results: a 1x1 pool returns its input, a 2x2 pool of a map with even sides
+    uses ``_HalvingMean``, anything else torch's own."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        plain = self.padding in (0, (0, 0)) and self.divisor_override is None and x.dim() == 4
+        if plain and self.kernel_size in (1, (1, 1)) and self.stride in (1, (1, 1)):
+            return x
+        if plain and self.kernel_size in (2, (2, 2)) and self.stride in (2, (2, 2)) and not x.shape[-1] % 2 \
+                and not x.shape[-2] % 2:
+            return _HalvingMean.apply(x)
+        return super().forward(x)
+
+
+def fast_average_pools(model: torch.nn.Module) -> int:
+    """Give every ``nn.AvgPool2d`` of ``model`` the ``FastAvgPool2d`` forward, in place (they hold no weights:
+    the state_dict is unchanged); returns how many."""
+    swapped = 0
+    for module in model.modules():
+        for name, child in module.named_children():
+            if type(child) is torch.nn.AvgPool2d:
+                fast = FastAvgPool2d(child.kernel_size, child.stride, child.padding, child.ceil_mode,
+                                     child.count_include_pad, child.divisor_override)
+                setattr(module, name, fast.train(child.training))
+                swapped += 1
+    return swapped

@@ -266,10 +266,12 @@ def is_complete(out: Path, object_id: str) -> bool:
 
 
 def write_png(image: np.ndarray, path: Path) -> None:
-    """Write atomically: a temp name then os.replace, so a kill never leaves a truncated PNG."""
+    """Write atomically: a temp name then os.replace, so a kill never leaves a truncated PNG. Not fsynced: an
+    fsync a view was a tenth of rendering one (6.6 of 69 ms an object at 96 px, 2026-12-25), and a view a power
+    cut left empty or cut short fails ``is_complete``, so the next run renders it again."""
     from PIL import Image
 
-    atomic_write(path, lambda tmp: Image.fromarray(image).save(tmp, format="PNG"))
+    atomic_write(path, lambda tmp: Image.fromarray(image).save(tmp, format="PNG"), durable=False)
 
 
 def render_one(

@@ -26,7 +26,6 @@ import json
 import math
 import os
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +39,11 @@ from snare_features.encoders import RANDOM_INIT_SEED, EncoderSpec, load_encoder
 from snare_features.errors import BadInputError
 from snare_features.fileio import atomic_write, read_json
 from snare_features.interrupts import check as check_interrupt
-from snare_features.producers.pooling import encode_views
+from snare_features.producers.pooling import encode_views, fast_average_pools
 from snare_features.producers.replicas import Replicas
+from snare_features.producers.share_views import Shifts, draw_shifts, share_views
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
+from snare_features.producers.text_context import encode_texts
 from snare_features.producers.vocabulary import CompactVocabulary
 from snare_features.sources import DEFAULT_VIEWS, ViewSource, load_annotations
 
@@ -56,6 +57,9 @@ RECIPE = ("stand-in v10: contrastive, same-view hard negatives, view-matched one
 # the demo's checkpoint settings and of the record, so a checkpoint of the older bf16 tower is trained again
 BF16_TOWER = ("stem and stages under bf16 autocast, the attention pool for its first token in fp32 "
               "(producers/pooling.py)")
+# and its text tower (since 2026-12-25; before, over the whole context), recorded and part of the settings likewise
+BF16_TEXT = ("open_clip's forward in fp32, each share's descriptions up to the longest one's end of text "
+             "(producers/text_context.py)")
 # per-view auxiliary targets (warm-up only)
 HEADS = ("category", "colour", "part", "count", "side_visible", "sticker_visible")
 # the heads a configuration can weigh within the heads' mean, in words for the encoder's record
@@ -189,18 +193,8 @@ def warmup_record(cfg: WarmupConfig) -> dict[str, Any]:
             "replicas": cfg.replicas,
             "device": str(resolve_device(cfg.device)), "precision": precision,
             "image_tower": BF16_TOWER if precision == "bf16" else "open_clip's forward in fp32",
+            "text_tower": BF16_TEXT if precision == "bf16" else "open_clip's forward in fp32 over the whole context",
             "sources": [[str(s), str(a)] for s, a in cfg.sources], "truth": [str(t) for t in cfg.truth]}
-
-
-def augment_views(images: torch.Tensor, rng: np.random.Generator, pad: int = 4) -> torch.Tensor:
-    """Random translation by up to ``pad`` px (edge padding) and horizontal flips; colours and proportions kept."""
-    n, _, h, w = images.shape
-    padded = torch.nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")
-    dy, dx = rng.integers(0, 2 * pad + 1, size=(2, n))
-    out = torch.stack([padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(n)])
-    flip = torch.from_numpy(rng.random(n) < 0.5)
-    out[flip] = out[flip].flip(-1)
-    return out
 
 
 def entry_kinds(annotations: Path, n_entries: int) -> list[str] | None:
@@ -341,11 +335,13 @@ def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tens
     """A share of a warm-up step on its replica: its views' raw image embeddings (fp32, whatever the tower's
     autocast), its descriptions' normalised text embeddings. Autocast is per thread: entered (by encode_views)
     in the replica's own thread. In bf16 (another draw of the recipe anyway) a ModifiedResNet's attention pool is
-    computed for the one token it returns, in fp32 (producers/pooling.py: the same math); fp32 runs open_clip's
-    forward as stand-in v10 was validated."""
+    computed for the one token it returns, in fp32 (producers/pooling.py), and the text tower runs up to the
+    share's longest description (producers/text_context.py): the same math; fp32 runs open_clip's forward as
+    stand-in v10 was validated."""
     views = views.contiguous(memory_format=torch.channels_last)
-    image = encode_views(model, views, bf16=True) if precision == "bf16" else model.encode_image(views)
-    return image, model.encode_text(tokens, normalize=True)
+    if precision == "bf16":
+        return encode_views(model, views, bf16=True), encode_texts(model, tokens)
+    return model.encode_image(views), model.encode_text(tokens, normalize=True)
 
 
 def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
@@ -357,6 +353,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     precision = warmup_precision(cfg.precision, cfg.device)
     # channels-last: a demo warm-up step took 131-171 ms against 198-235 contiguous, quiet (contention.py)
     model = encoder.model.train().to(memory_format=torch.channels_last)
+    if device.type == "cpu":
+        fast_average_pools(model)  # the same values, faster on a CPU (pooling.py)
     texts: list[str] = []
     kinds: list[str | None] = []
     targets: list[tuple[Path, str]] = []
@@ -419,7 +417,13 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     shares, share_rows, unshare = share_layout(batch_size, cfg.replicas)
     unshare = unshare.to(device)
     learning_rates: list[float] = []  # each step's, for the token rows no description uses (vocabulary.py)
-    encode = partial(encode_share, precision=precision)
+    normalise = split.normalise if split is not None else None
+
+    def encode(replica: torch.nn.Module, rows: torch.Tensor, views: torch.Tensor, shifts: Shifts | None,
+               share_tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:  # in the replica's thread (share_views.py)
+        batch = share_views(images, rows, views, shifts, normalise)
+        return encode_share(replica, batch.to(device), share_tokens.to(device), precision)
+
     with Replicas(model, len(shares), threads=device.type == "cpu") as replicas:
         bar = tqdm(range(cfg.steps), desc="encoder warm-up", disable=not progress)
         for _ in bar:
@@ -434,11 +438,10 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
             pick, view = torch.from_numpy(pick_np), torch.from_numpy(view_np)
             rows = torch.cat([target_rows[pick], distractor_rows[pick]])
             views = torch.cat([view, view])  # the distractor from the same view: the pair differs in what is said
-            batch = images[rows, views]
-            batch = split.normalise(batch) if split is not None else batch
-            batch = augment_views(batch, rng) if cfg.augment else batch
-            outputs = replicas.forward(encode, [(batch[share_rows[k]].to(device), tokens[pick[share]].to(device))
-                                                for k, share in enumerate(shares)])
+            shifts = draw_shifts(rng, len(rows)) if cfg.augment else None
+            outputs = replicas.forward(encode, [
+                (rows[r], views[r], None if shifts is None else shifts.take(r.numpy()), tokens[pick[share]])
+                for r, share in zip(share_rows, shares, strict=True)])
             raw = torch.cat([image for image, _ in outputs])[unshare]
             image_features = torch.nn.functional.normalize(raw, dim=-1)
             text_features = torch.cat([text for _, text in outputs])
