@@ -124,3 +124,24 @@ def test_the_text_tower_over_the_longest_description_is_open_clips_and_knows_whe
     model.text_pool_type = "argmax"
     model.attn_mask = torch.zeros_like(model.attn_mask)  # every token sees every other: no cut is exact
     assert not text_context.applies(model)
+
+
+def test_a_ten_step_warm_up_runs(tmp_path: Path) -> None:
+    """torch's one-cycle schedule divided by zero at exactly 10 steps (its rise, 10 % of the steps, less one);
+    ``snare-feat demo --warmup-steps 10`` stopped with a traceback there."""
+    from conftest import unrendered_benchmark
+    from test_probe import short_warmup
+
+    weights = short_warmup(unrendered_benchmark(tmp_path / "bench"), tmp_path / "w.pt", steps=10)
+    assert "visual.conv1.weight" in weights
+    from snare_features.producers.warmup import one_cycle
+    for steps in (10, 11, 4000):  # up to about the peak, then down to almost nothing
+        optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+        schedule = one_cycle(optimizer, 1.0, steps)
+        rates = []
+        for _ in range(steps):
+            rates.append(optimizer.param_groups[0]["lr"])
+            optimizer.step()
+            schedule.step()
+        assert np.isfinite(rates).all() and max(rates) == pytest.approx(1.0, rel=0.05) and rates[-1] < 0.01
+        assert int(np.argmax(rates)) == round(0.1 * steps - 1) or steps < 20  # the rise: 10 % of the steps

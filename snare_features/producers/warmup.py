@@ -330,6 +330,13 @@ def warmup_precision(precision: str, device: str) -> str:
     return "bf16" if resolve_precision(precision, resolve_device(device)) == "bf16" else "fp32"
 
 
+def one_cycle(optimizer: torch.optim.Optimizer, lr: float, steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
+    """torch's one-cycle schedule, its first 10 % rising. torch divides by that phase's length in steps less one,
+    0 for a 10-step warm-up (a ZeroDivisionError at the first step): there the rise takes 11 %."""
+    rise = 0.1 if steps * 0.1 != 1 else 0.11
+    return torch.optim.lr_scheduler.OneCycleLR(optimizer, lr, total_steps=steps, pct_start=rise)
+
+
 def encode_share(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor,
                  precision: str = "fp32") -> tuple[torch.Tensor, ...]:
     """A share of a warm-up step on its replica: its views' raw image embeddings (fp32, whatever the tower's
@@ -410,7 +417,7 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     loss_fn = open_clip.ClipLoss()
     optimizer = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr,
                                   weight_decay=cfg.weight_decay, fused=True)  # one kernel: 5 ms a step on CPU
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
+    schedule = one_cycle(optimizer, cfg.lr, cfg.steps)
     rng = np.random.default_rng(cfg.seed)
     batch_size = min(cfg.batch_size, len(texts))
     draw = draw_weights(kinds, cfg.kind_weights)
