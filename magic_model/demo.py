@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import time
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -131,6 +132,19 @@ def clear_stale_run(run: Path, cfg: TrainConfig, say: Any) -> None:
     claim_folder(run, "a demo run", DEMO)
 
 
+def make_corpus(cfg: DemoConfig, corpus: Path, bench: Path, pool: Executor) -> None:
+    """The warm-up's corpus: other synthetic objects (seed + 1000), rendered as the benchmark, none of them in it,
+    its test split joined with its answers (the warm-up learns from every split of it)."""
+    from snare_features.producers.synth import synthesize
+
+    synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=cfg.render_size,
+               progress=cfg.progress, pool=pool)
+    ids = json.loads((corpus / "objects.json").read_text()).keys()
+    if set(ids) & set(json.loads((bench / "objects.json").read_text())):
+        raise RuntimeError("the pretraining corpus shares objects with the benchmark")
+    labelled_test_file(corpus / "folds")
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run every stage (each resumable: a rerun skips finished work) and return the report."""
     from magic_model.evaluate import evaluate
@@ -139,7 +153,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     from magic_model.sweep import train_one
     from snare_features.encoders import EncoderSpec
     from snare_features.extract import ExtractConfig, run_extract
-    from snare_features.producers.synth import synthesize
+    from snare_features.producers.synth import spawned_pool, synthesize
     from snare_features.producers.warmup import WarmupConfig, contrastive_warmup, warmup_record, write_record
     from snare_features.sources import ViewSource
 
@@ -153,15 +167,23 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     redone: list[str] = []  # the stages that did work (a rerun that finds everything done keeps the old timings)
     bench, folds = out / "benchmark", out / "benchmark" / "folds"
     say(f"[1/5] synthetic benchmark: {cfg.objects} objects, rendered at {cfg.render_size} px -> {bench}")
-    synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress,
-               workers=cfg.synth_workers)
-    lap("synth+render")
     pretrained = cfg.pretrained
-    if pretrained is None:
+    corpus = out / "pretrain" / f"{cfg.pretrain_objects}-objects-{cfg.render_size}px"  # rendered as the benchmark
+    encoder_record = None
+    if pretrained is None:  # the stand-in's checkpoint of these settings, if a run made it
         settings = warmup_settings(cfg)
         checkpoint = warmup_checkpoint(out, settings)
-        corpus = out / "pretrain" / f"{cfg.pretrain_objects}-objects-{cfg.render_size}px"  # rendered as the benchmark
         settings_file = checkpoint.with_suffix(".json")
+        encoder_record = read_warmup_record(settings_file, settings) if checkpoint.exists() else None
+    warm_up = pretrained is None and encoder_record is None
+    with spawned_pool(cfg.synth_workers) as pool:  # the benchmark and the corpus on the same processes
+        synthesize(bench, n_objects=cfg.objects, seed=cfg.seed, size=cfg.render_size, progress=cfg.progress,
+                   pool=pool)
+        if warm_up and cfg.pretrain_objects:
+            say(f"      the warm-up's corpus: {cfg.pretrain_objects} other objects, seed {cfg.seed + 1000} -> {corpus}")
+            make_corpus(cfg, corpus, bench, pool)
+    lap("synth+render")
+    if pretrained is None:
         say(
             f"[2/5] NO CLIP WEIGHTS: the encoder is a stand-in, a small open_clip model ({Path(cfg.model).name}) "
             f"trained from random init for {cfg.warmup_steps} steps with open_clip's contrastive loss and per-view "
@@ -171,16 +193,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             f"benchmark) plus the benchmark's TRAIN split; val and test objects are never seen. It is not CLIP; "
             f"accuracies are not comparable to the paper's."
         )
-        encoder_record = read_warmup_record(settings_file, settings) if checkpoint.exists() else None
-        if encoder_record is None:
+        if warm_up:
             sources, truth = [(bench / "screenshots", folds / "train.json")], [bench / "objects.json"]
             if cfg.pretrain_objects:
-                synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=cfg.render_size,
-                           progress=cfg.progress, workers=cfg.synth_workers)
-                ids = json.loads((corpus / "objects.json").read_text()).keys()
-                if set(ids) & set(json.loads((bench / "objects.json").read_text())):
-                    raise RuntimeError("the pretraining corpus shares objects with the benchmark")
-                labelled_test_file(corpus / "folds")
                 sources += [(corpus / "screenshots", corpus / "folds" / f"{s}.json")
                             for s in ("train", "val", "test_labelled")]
                 truth.append(corpus / "objects.json")
@@ -193,7 +208,6 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             write_record(settings_file, {"settings": settings, "record": encoder_record})  # after the checkpoint
         pretrained = str(checkpoint)
     else:
-        encoder_record = None
         say(f"[2/5] encoder: {cfg.model} with weights {pretrained}")
     lap("warm-up")
     store = out / "features.zarr"

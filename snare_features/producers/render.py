@@ -17,7 +17,8 @@ import multiprocessing
 import os
 import sys
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -319,12 +320,14 @@ def render_meshes(
     progress: bool = True,
     workers: int = 1,
     cluster: str | None = None,
+    pool: Executor | None = None,
 ) -> RenderReport:
     """Render every mesh under ``meshes`` (a file or folder) into ``out``, failures to render_failures.json.
 
     A bad file is reported with its path and reason while the others render. The failures file is
     rewritten on every run, so it always lists the last run's failures (an empty list when none).
-    Rendering runs in ``workers`` spawned processes (0: in this process), or on a dask ``cluster``:
+    Rendering runs in ``workers`` spawned processes (0: in this process), on ``pool`` (spawned processes the
+    caller keeps for more work), or on a dask ``cluster``:
     besides using more cores, this keeps OpenGL out of the caller, since loading torchvision's
     extension after an OSMesa context exists crashes the process.
     """
@@ -339,9 +342,11 @@ def render_meshes(
         from snare_features.cluster import map_on_dask
 
         results = map_on_dask(job, items, cluster, "render", progress=progress)
-    elif workers > 0 and items:
-        with ProcessPoolExecutor(min(workers, len(items)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            results = list(tqdm(pool.map(job, items, chunksize=4), total=len(items), desc="render", unit="obj",
+    elif items and (pool is not None or workers > 0):
+        own = ProcessPoolExecutor(min(workers, len(items)), mp_context=multiprocessing.get_context("spawn")) \
+            if pool is None else nullcontext(pool)
+        with own as chosen:
+            results = list(tqdm(chosen.map(job, items, chunksize=4), total=len(items), desc="render", unit="obj",
                                 disable=not progress))
     else:
         results = [job(item) for item in tqdm(items, desc="render", unit="obj", disable=not progress)]

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.synth.folds import SynthObject, make_benchmark
 from snare_features.producers.synth.shapes import CATEGORIES, Attrs, build_mesh
 
-__all__ = ["KINDS_FILE", "SynthReport", "synthesize"]
+__all__ = ["KINDS_FILE", "SynthReport", "spawned_pool", "synthesize"]
 KINDS_FILE = "kinds.json"  # beside the folds: what each entry's description is about, entry by entry
 
 
@@ -62,14 +63,22 @@ def write_mesh(attrs: Attrs, path: Path) -> None:
     atomic_write(path, build_mesh(attrs).export(file_type="ply"))
 
 
-def write_meshes(objects: list[SynthObject], folder: Path, workers: int, progress: bool) -> None:
+def spawned_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes (at least one) for meshes and renders: spawned, not forked, so none inherits
+    an OpenGL context or torch's threads. They start at the first task, so an unused pool costs nothing."""
+    return ProcessPoolExecutor(max(1, workers), mp_context=multiprocessing.get_context("spawn"))
+
+
+def write_meshes(objects: list[SynthObject], folder: Path, workers: int, progress: bool,
+                 pool: Executor | None = None) -> None:
     """The meshes not yet written (an id names its mesh, so a file there is this object's finished mesh: a rerun
-    builds only what an interrupted one left), in ``workers`` spawned processes (0 or 1: in this one)."""
+    builds only what an interrupted one left), on ``pool``, else in ``workers`` spawned processes (0 or 1: in
+    this one)."""
     todo = [(o.attrs, folder / f"{o.object_id}.ply") for o in objects if not (folder / f"{o.object_id}.ply").exists()]
     bar = tqdm(total=len(todo), desc="meshes", unit="obj", disable=not progress)
-    if workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            for _ in pool.map(write_mesh, *zip(*todo, strict=True), chunksize=8):
+    if todo and (pool is not None or (workers > 1 and len(todo) > 1)):
+        with spawned_pool(min(workers, len(todo))) if pool is None else nullcontext(pool) as chosen:
+            for _ in chosen.map(write_mesh, *zip(*todo, strict=True), chunksize=8):
                 check_interrupt()
                 bar.update()
     else:
@@ -89,17 +98,19 @@ def synthesize(
     backend: str = "auto",
     progress: bool = True,
     workers: int = 0,
+    pool: Executor | None = None,
 ) -> SynthReport:
     """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes). Meshes
     are built in ``workers`` spawned processes (0 or 1: in this one) and rendered in as many (at least one:
-    rendering keeps OpenGL out of this process)."""
+    rendering keeps OpenGL out of this process), or both on ``pool`` (``spawned_pool``: the demo's benchmark and
+    corpus share one, so its processes start once and each creates its OpenGL context once)."""
     objects, folds = make_benchmark(n_objects, seed)
     out = claim_folder(out, "a synthetic benchmark", "synth")
     meshes = out / "meshes"
     check_meshes_folder(meshes, {o.object_id for o in objects})
     meshes.mkdir(parents=True, exist_ok=True)
     (out / "folds").mkdir(exist_ok=True)
-    write_meshes(objects, meshes, workers, progress)
+    write_meshes(objects, meshes, workers, progress, pool)
     dump_json(out / "objects.json", {o.object_id: object_record(o) for o in objects})
     for split in ("train", "val"):
         dump_json(out / "folds" / f"{split}.json", [{k: v for k, v in e.items() if k != "kind"} for e in folds[split]])
@@ -118,5 +129,5 @@ def synthesize(
         from snare_features.producers.render import render_meshes
 
         report.render_failures = render_meshes(meshes, out / "screenshots", size=size, backend=backend,
-                                               progress=progress, workers=max(workers, 1)).failed
+                                               progress=progress, workers=max(workers, 1), pool=pool).failed
     return report
