@@ -145,3 +145,32 @@ def test_a_ten_step_warm_up_runs(tmp_path: Path) -> None:
             schedule.step()
         assert np.isfinite(rates).all() and max(rates) == pytest.approx(1.0, rel=0.05) and rates[-1] < 0.01
         assert int(np.argmax(rates)) == round(0.1 * steps - 1) or steps < 20  # the rise: 10 % of the steps
+
+
+def test_the_token_tables_decay_runs_on_one_thread_and_gives_the_threads_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``CompactVocabulary.restore`` replays AdamW's decay of the unused rows, 4,000 x 73 small products for the
+    demo: on two threads under OpenMP's passive wait that took 22.3 s, on one 2.2 (2026-12-25). The same values."""
+    from snare_features.encoders import EncoderSpec, load_encoder
+    from snare_features.producers.vocabulary import CompactVocabulary
+
+    encoder = load_encoder(EncoderSpec(model=str(DEMO_CONFIG), pretrained="none"))
+    tokens = encoder.tokenizer(["a red mug", "three legs"])
+    before = encoder.model.token_embedding.weight.detach().clone()
+    vocabulary = CompactVocabulary(encoder.model, tokens)
+    seen: list[int] = []
+    real_mul = torch.Tensor.mul_
+    def counted_mul(self: torch.Tensor, factor: float) -> torch.Tensor:
+        seen.append(torch.get_num_threads())
+        return real_mul(self, factor)
+
+    monkeypatch.setattr(torch.Tensor, "mul_", counted_mul)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        vocabulary.restore([1e-3, 2e-3], weight_decay=0.1)
+        assert torch.get_num_threads() == 2 and seen and set(seen) == {1}
+    finally:
+        torch.set_num_threads(threads)
+    unused = ~torch.isin(torch.arange(before.shape[0]), torch.unique(tokens))
+    expected = before[unused].mul(1 - 1e-4).mul(1 - 2e-4)
+    assert torch.equal(encoder.model.token_embedding.weight.detach()[unused], expected)

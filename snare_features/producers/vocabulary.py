@@ -55,10 +55,18 @@ class CompactVocabulary:
         unused[rows] = False
         rest = weight[unused].reshape(-1)
         factors = [1 - lr * weight_decay for lr in learning_rates]
-        for start in range(0, rest.numel(), DECAY_BLOCK):
-            block = rest[start:start + DECAY_BLOCK]
-            for factor in factors:
-                block.mul_(factor)
+        threads = torch.get_num_threads()
+        # one thread: each of the 4,000 x 73 products is too small for two, and with OpenMP's passive wait (the
+        # console script's) waking the second thread for each cost more than the product (1.25 s against 0.32
+        # for 1,000 steps on 2 cores, 2026-12-25)
+        torch.set_num_threads(1)
+        try:
+            for start in range(0, rest.numel(), DECAY_BLOCK):
+                block = rest[start:start + DECAY_BLOCK]
+                for factor in factors:
+                    block.mul_(factor)
+        finally:
+            torch.set_num_threads(threads)
         weight[unused] = rest.view(-1, weight.shape[1])
         weight[rows] = trained
         self.model.token_embedding = self.full
