@@ -75,7 +75,7 @@ def main() -> None:
         if name in NOW:
             fast_average_pools(inputs.model)
         encode = {"open-clip-bf16": open_clip_bf16, "first-token-bf16": first_token_bf16}.get(name) or \
-            functools.partial(warmup.encode_share, precision="bf16" if name.endswith("bf16-now") else "fp32")
+            functools.partial(warmup.encode_share, precision="bf16" if name == "bf16-now" else "fp32")
         setups[name] = (inputs, torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True), encode)
     plain = warmup.encode_share
 

@@ -18,7 +18,7 @@ import os
 import sys
 from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -311,6 +311,18 @@ def _render_item(item: tuple[str, Path], out: Path, size: int, force: bool, back
     return render_one(path, out, size=size, force=force, object_id=object_id, backend=backend)
 
 
+def spawned_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes (at least one) for meshes and renders: spawned, not forked, so none inherits
+    an OpenGL context or torch's threads. They start at the first task, so an unused pool costs nothing."""
+    return ProcessPoolExecutor(max(1, workers), mp_context=multiprocessing.get_context("spawn"))
+
+
+def pool_or_spawned(pool: Executor | None, workers: int) -> AbstractContextManager[Executor]:
+    """The caller's ``pool``, left running for its next work, else a ``spawned_pool`` of ``workers`` for this
+    block alone."""
+    return nullcontext(pool) if pool is not None else spawned_pool(workers)
+
+
 def render_meshes(
     meshes: Path,
     out: Path,
@@ -343,9 +355,7 @@ def render_meshes(
 
         results = map_on_dask(job, items, cluster, "render", progress=progress)
     elif items and (pool is not None or workers > 0):
-        own = ProcessPoolExecutor(min(workers, len(items)), mp_context=multiprocessing.get_context("spawn")) \
-            if pool is None else nullcontext(pool)
-        with own as chosen:
+        with pool_or_spawned(pool, min(workers, len(items))) as chosen:
             results = list(tqdm(chosen.map(job, items, chunksize=4), total=len(items), desc="render", unit="obj",
                                 disable=not progress))
     else:

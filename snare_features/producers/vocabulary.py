@@ -57,8 +57,8 @@ class CompactVocabulary:
         factors = [1 - lr * weight_decay for lr in learning_rates]
         threads = torch.get_num_threads()
         # one thread: each of the 4,000 x 73 products is too small for two, and with OpenMP's passive wait (the
-        # console script's) waking the second thread for each cost more than the product (1.25 s against 0.32
-        # for 1,000 steps on 2 cores, 2026-12-25)
+        # console script's) waking the second thread for each cost more than the product (22.3 s against 2.2
+        # for 4,000 steps on 2 idle cores, 2026-12-25)
         torch.set_num_threads(1)
         try:
             for start in range(0, rest.numel(), DECAY_BLOCK):

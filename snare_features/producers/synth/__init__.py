@@ -11,9 +11,7 @@ byte-identical JSON and meshes.
 from __future__ import annotations
 
 import json
-import multiprocessing
-from concurrent.futures import Executor, ProcessPoolExecutor
-from contextlib import nullcontext
+from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -21,6 +19,7 @@ from tqdm import tqdm
 
 from snare_features.fileio import atomic_write, claim_folder
 from snare_features.interrupts import check as check_interrupt
+from snare_features.producers.render import pool_or_spawned, spawned_pool
 from snare_features.producers.synth.folds import SynthObject, make_benchmark
 from snare_features.producers.synth.shapes import CATEGORIES, Attrs, build_mesh
 
@@ -63,12 +62,6 @@ def write_mesh(attrs: Attrs, path: Path) -> None:
     atomic_write(path, build_mesh(attrs).export(file_type="ply"))
 
 
-def spawned_pool(workers: int) -> ProcessPoolExecutor:
-    """``workers`` spawned processes (at least one) for meshes and renders: spawned, not forked, so none inherits
-    an OpenGL context or torch's threads. They start at the first task, so an unused pool costs nothing."""
-    return ProcessPoolExecutor(max(1, workers), mp_context=multiprocessing.get_context("spawn"))
-
-
 def write_meshes(objects: list[SynthObject], folder: Path, workers: int, progress: bool,
                  pool: Executor | None = None) -> None:
     """The meshes not yet written (an id names its mesh, so a file there is this object's finished mesh: a rerun
@@ -77,7 +70,7 @@ def write_meshes(objects: list[SynthObject], folder: Path, workers: int, progres
     todo = [(o.attrs, folder / f"{o.object_id}.ply") for o in objects if not (folder / f"{o.object_id}.ply").exists()]
     bar = tqdm(total=len(todo), desc="meshes", unit="obj", disable=not progress)
     if todo and (pool is not None or (workers > 1 and len(todo) > 1)):
-        with spawned_pool(min(workers, len(todo))) if pool is None else nullcontext(pool) as chosen:
+        with pool_or_spawned(pool, min(workers, len(todo))) as chosen:
             for _ in chosen.map(write_mesh, *zip(*todo, strict=True), chunksize=8):
                 check_interrupt()
                 bar.update()
