@@ -174,3 +174,70 @@ def test_the_token_tables_decay_runs_on_one_thread_and_gives_the_threads_back(mo
     unused = ~torch.isin(torch.arange(before.shape[0]), torch.unique(tokens))
     expected = before[unused].mul(1 - 1e-4).mul(1 - 2e-4)
     assert torch.equal(encoder.model.token_embedding.weight.detach()[unused], expected)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_the_stem_norms_on_nchw_copies_are_torchs_batchnorm_up_to_rounding(dtype: torch.dtype) -> None:
+    """Output, gradients and running statistics as ``nn.BatchNorm2d``'s on a channels-last map (under bf16
+    autocast, as the warm-up runs it, for bf16), the output and the input's gradient channels-last as torch's are;
+    an NCHW map goes to torch's own BatchNorm, so it is the same to the bit."""
+    from snare_features.producers.stem_norms import NchwBatchNorm2d
+
+    generator = torch.Generator().manual_seed(3)
+    theirs, ours = torch.nn.BatchNorm2d(6), NchwBatchNorm2d(6)
+    with torch.no_grad():
+        theirs.weight.uniform_(0.5, 1.5, generator=generator)
+        theirs.bias.uniform_(-1, 1, generator=generator)
+    start = {name: tensor.clone() for name, tensor in theirs.state_dict().items()}
+    x = (3 * torch.randn(8, 6, 20, 20, generator=generator) + 1).to(dtype)
+    grad = torch.randn(x.shape, generator=generator).to(dtype)
+    tolerance = {"rtol": 1e-4, "atol": 1e-4} if dtype == torch.float32 else {"rtol": 2e-2, "atol": 5e-2}
+    for layout in (torch.channels_last, torch.contiguous_format):
+        results = []
+        for norm in (theirs, ours):
+            norm.load_state_dict(start)  # the same running statistics before each layout's step
+            norm.zero_grad()
+            leaf = x.contiguous(memory_format=layout).requires_grad_()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+                out = norm(leaf)
+            out.backward(grad.contiguous(memory_format=layout))
+            assert out.is_contiguous(memory_format=layout) and leaf.grad.is_contiguous(memory_format=layout)
+            results.append([out.detach(), leaf.grad, norm.weight.grad, norm.bias.grad, norm.running_mean.clone(),
+                            norm.running_var.clone()])
+        for name, their, our in zip(("output", "input grad", "weight grad", "bias grad", "mean", "var"), *results,
+                                    strict=True):
+            if layout == torch.contiguous_format:
+                assert torch.equal(our, their), name
+            else:
+                scale = float(their.abs().max()) if name.endswith("grad") else 1.0  # sums of 3,200 products
+                torch.testing.assert_close(our.float(), their.float(), rtol=tolerance["rtol"],
+                                           atol=tolerance["atol"] * scale, msg=name)
+
+
+def test_only_a_bf16_warm_up_puts_the_resnets_stem_norms_on_nchw_copies(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The demo ResNet's three stem BatchNorms are swapped, nothing else and no other tower, its state_dict unchanged;
+    a bf16 warm-up swaps them, an fp32 one (stand-in v10 as validated, ``make study``) does not."""
+    from conftest import tiny_spec, unrendered_benchmark
+    from test_probe import short_warmup
+
+    from snare_features.encoders import EncoderSpec, load_encoder
+    from snare_features.producers import warmup
+    from snare_features.producers.stem_norms import NchwBatchNorm2d, stem_norms_on_nchw
+
+    model = load_encoder(EncoderSpec(model=str(DEMO_CONFIG), pretrained="none")).model
+    before = {name: tensor.clone() for name, tensor in model.state_dict().items()}
+    assert stem_norms_on_nchw(model) == 3
+    assert [name for name, m in model.named_modules() if isinstance(m, NchwBatchNorm2d)] == \
+        ["visual.bn1", "visual.bn2", "visual.bn3"]
+    after = model.state_dict()
+    assert list(after) == list(before) and all(torch.equal(after[n], before[n]) for n in before)
+    assert stem_norms_on_nchw(load_encoder(tiny_spec()).model) == 0  # a ViT
+
+    swapped: list[int] = []
+    monkeypatch.setattr(warmup, "stem_norms_on_nchw", lambda model: swapped.append(stem_norms_on_nchw(model)))
+    bench = unrendered_benchmark(tmp_path / "bench")
+    short_warmup(bench, tmp_path / "fp32.pt", steps=2, precision="fp32")
+    assert swapped == []
+    short_warmup(bench, tmp_path / "bf16.pt", steps=2, precision="bf16")
+    assert swapped == [3]

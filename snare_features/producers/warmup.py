@@ -42,6 +42,7 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.producers.pooling import encode_views, fast_average_pools
 from snare_features.producers.replicas import Replicas
 from snare_features.producers.share_views import Shifts, draw_shifts, share_views
+from snare_features.producers.stem_norms import stem_norms_on_nchw
 from snare_features.producers.synth.shapes import COUNT_SHOWN_IN, SIDE_SEEN_IN, SIDE_SHOWN_IN, sticker_visible_in
 from snare_features.producers.text_context import encode_texts
 from snare_features.producers.vocabulary import CompactVocabulary
@@ -53,10 +54,11 @@ RECIPE = ("stand-in v10: contrastive, same-view hard negatives, view-matched one
           "part-present head x2, the proportions regressed by one unit of two outputs (x1); the heads drawn from "
           "the warm-up's seed; the batch in two shares on two replicas, BatchNorm per share")
 # how a bf16 warm-up computes its image tower (since 2026-12-25; before, open_clip's forward under autocast, the
-# pool in bf16 on torch's flash attention, which back-propagates 10x slower in bf16 than in fp32 on a CPU): part of
-# the demo's checkpoint settings and of the record, so a checkpoint of the older bf16 tower is trained again
-BF16_TOWER = ("stem and stages under bf16 autocast, the attention pool for its first token in fp32 "
-              "(producers/pooling.py)")
+# pool in bf16 on torch's flash attention, which back-propagates 10x slower in bf16 than in fp32 on a CPU; the
+# stem's BatchNorms on NCHW copies since stop 45): part of the demo's checkpoint settings and of the record, so a
+# checkpoint of an older bf16 tower is trained again
+BF16_TOWER = ("stem and stages under bf16 autocast, the stem's BatchNorms on NCHW copies "
+              "(producers/stem_norms.py), the attention pool for its first token in fp32 (producers/pooling.py)")
 # and its text tower (since 2026-12-25; before, over the whole context), recorded and part of the settings likewise
 BF16_TEXT = ("open_clip's forward in fp32, each share's descriptions up to the longest one's end of text "
              "(producers/text_context.py)")
@@ -362,6 +364,8 @@ def contrastive_warmup(cfg: WarmupConfig, progress: bool = True) -> Path:
     model = encoder.model.train().to(memory_format=torch.channels_last)
     if device.type == "cpu":
         fast_average_pools(model)  # the same values, faster on a CPU (pooling.py)
+        if precision == "bf16":
+            stem_norms_on_nchw(model)  # another rounding, faster on a CPU (stem_norms.py)
     texts: list[str] = []
     kinds: list[str | None] = []
     targets: list[tuple[Path, str]] = []
