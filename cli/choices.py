@@ -80,3 +80,23 @@ def parse_seeds(spec: str) -> list[int]:
     if not match or int(match.group(1)) > int(match.group(2)):
         raise BadInputError(f"--seeds {spec!r}: expected a range A-B with A <= B, e.g. 0-9")
     return list(range(int(match.group(1)), int(match.group(2)) + 1))
+
+
+def parse_views(spec: str) -> tuple[int, ...]:
+    """'6-13' -> (6, ..., 13); '0,6,8' -> (0, 6, 8): which of the 14 ShapeNetSem views to render."""
+    import re
+
+    from snare_features.errors import BadInputError
+    from snare_features.producers.render import check_views
+
+    ranged = re.fullmatch(r"\s*(\d+)\s*-\s*(\d+)\s*", spec)
+    if ranged:
+        views = list(range(int(ranged.group(1)), int(ranged.group(2)) + 1))
+    elif re.fullmatch(r"\s*\d+\s*(,\s*\d+\s*)*", spec):
+        views = [int(v) for v in spec.split(",")]
+    else:
+        raise BadInputError(f"--views {spec!r}: expected a range like 6-13 or numbers like 0,6,8")
+    try:
+        return check_views(views)
+    except BadInputError as err:
+        raise BadInputError(f"--views {spec!r}: {str(err).split(': ', 1)[-1]}") from None

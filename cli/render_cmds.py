@@ -30,10 +30,14 @@ def render(
     workers: Annotated[int, typer.Option(help="Rendering processes (spawned); 0 renders in this process.")] = 1,
     cluster: Annotated[str | None, typer.Option(
         help="Render on dask: 'local:N' worker processes or a scheduler address.")] = None,
+    views: Annotated[str, typer.Option(
+        "--views", help="Which of the 14 views to render: a range like 6-13 (the 8 SNARE and MAGiC read) or numbers "
+                        "like 0,6,8.")] = "0-13",
 ) -> None:
-    """Render meshes into 14 ShapeNetSem-style views each (6 axis views, then 8 around at 45 degrees).
+    """Render meshes into 14 ShapeNetSem-style views each (6 axis views, then 8 around at 45 degrees), or the
+    --views chosen.
 
-    Objects whose 14 PNGs are complete are skipped, so an interrupted run resumes.
+    Objects whose PNGs (of those views) are complete are skipped, so an interrupted run resumes.
 
     Files that fail to load are named at the end and in <out>/render_failures.json; exit code 1 then.
 
@@ -43,12 +47,17 @@ def render(
 
         snare-feat render chair.glb --out shots --size 512 --backend egl --force
 
+        snare-feat render ShapeNetSem/models --out screenshots --views 6-13
+
         snare-feat render ShapeNetSem/models --out screenshots --cluster local:8
     """
+    from cli.choices import parse_views
     from snare_features.producers.render import render_meshes
 
+    chosen = parse_views(views)
     on_interrupt(f"finished objects are kept in {out}; run the same command again to render the rest")
-    report = render_meshes(meshes, out, size=size, backend=backend, force=force, workers=workers, cluster=cluster)
+    report = render_meshes(meshes, out, size=size, backend=backend, force=force, workers=workers, cluster=cluster,
+                           views=chosen)
     typer.echo(f"rendered {len(report.rendered)}, skipped {len(report.skipped)}, failed {len(report.failed)}")
     for failure in report.failed:
         typer.echo(f"FAILED {failure['path']}: {failure['error']}", err=True)

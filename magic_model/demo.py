@@ -133,12 +133,15 @@ def clear_stale_run(run: Path, cfg: TrainConfig, say: Any) -> None:
 
 
 def make_corpus(cfg: DemoConfig, corpus: Path, bench: Path, pool: Executor) -> None:
-    """The warm-up's corpus: other synthetic objects (seed + 1000), rendered as the benchmark, none of them in it,
-    its test split joined with its answers (the warm-up learns from every split of it)."""
+    """The warm-up's corpus: other synthetic objects (seed + 1000), rendered as the benchmark (the 8 views the
+    warm-up reads), none of them in it, its test split joined with its answers (the warm-up learns from every split
+    of it)."""
     from snare_features.producers.synth import synthesize
+    from snare_features.sources import DEFAULT_VIEWS  # the warm-up's (WarmupConfig.views)
 
+    # only the views the warm-up reads (6-13, SNARE's): the other 6 cost 6 of each object's 14 renders
     synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=cfg.render_size,
-               progress=cfg.progress, pool=pool)
+               progress=cfg.progress, pool=pool, views=DEFAULT_VIEWS)
     ids = json.loads((corpus / "objects.json").read_text()).keys()
     if set(ids) & set(json.loads((bench / "objects.json").read_text())):
         raise RuntimeError("the pretraining corpus shares objects with the benchmark")

@@ -25,6 +25,9 @@ def test_scaled_down_demo_end_to_end_and_resumable(tmp_path, one_torch_thread):
     printed = cli_run.stdout.splitlines()
     assert any("NOT CLIP" in line or "not CLIP" in line for line in printed)
     assert "a separate corpus of 20 other synthetic objects" in cli_run.stdout
+    corpus = next((out / "pretrain").iterdir()) / "screenshots"  # the views the warm-up reads, and no others
+    assert {p.name.rsplit("-", 1)[1] for p in corpus.rglob("*.png")} == {f"{k}.png" for k in range(6, 14)}
+    assert len(list((out / "benchmark" / "screenshots").rglob("*.png"))) == 24 * 14  # the benchmark: all 14
     report = json.loads((out / "report.json").read_text())
     assert set(report["results"]) == {"magic", "match"}
     for result in report["results"].values():

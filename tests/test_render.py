@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from conftest import snare_feat
+from conftest import snare_feat, snare_feat_here
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -63,6 +63,36 @@ def test_views_nonblank_differ_across_azimuths_and_repeat_exactly() -> None:
         assert np.abs(a.astype(int) - b.astype(int)).sum() > 0
     again = render_views(mug(), SIZE)
     assert all(np.array_equal(a, b) for a, b in zip(views, again, strict=True))
+
+
+def test_a_subset_of_views_renders_those_views_pixels_and_files_alone(tmp_path: Path) -> None:
+    """The warm-up's corpus renders the 8 views it reads: each the same pixels as in a render of all 14, only its
+    files written, complete for those views and not for all 14; a wrong choice is refused before any folder."""
+    every = render_views(mug(), SIZE)
+    some = render_views(mug(), SIZE, (13, 6, 9))
+    assert all(np.array_equal(a, every[k]) for a, k in zip(some, (13, 6, 9), strict=True))
+    meshes, out, ring = tmp_path / "meshes", tmp_path / "shots", tuple(range(6, 14))
+    write_formats(meshes)
+    first = render_meshes(meshes, out, size=SIZE, progress=False, views=ring)
+    assert sorted(first.rendered) == ["cone", "sphere", "textured"]
+    assert sorted(p.name for p in (out / "cone").iterdir()) == sorted(f"cone-{k}.png" for k in ring)
+    assert is_complete(out, "cone", ring) and not is_complete(out, "cone")
+    assert sorted(render_meshes(meshes, out, size=SIZE, progress=False, views=ring).skipped) == sorted(first.rendered)
+    whole = render_meshes(meshes, out, size=SIZE, progress=False)  # all 14 asked for: the rest rendered
+    assert sorted(whole.rendered) == sorted(first.rendered) and is_complete(out, "cone")
+    for wrong in ((14,), (), (3, 3), (-1, 2)):
+        with pytest.raises(BadInputError, match="distinct view numbers from 0 to 13"):
+            render_meshes(meshes, tmp_path / "never", size=SIZE, progress=False, views=wrong)
+    assert not (tmp_path / "never").exists()
+    cli = snare_feat_here("render", meshes, "--out", tmp_path / "cli", "--size", str(SIZE), "--workers", "0",
+                          "--views", "6,8")
+    assert cli.returncode == 0, cli.stderr
+    assert sorted(p.name for p in (tmp_path / "cli" / "cone").iterdir()) == ["cone-6.png", "cone-8.png"]
+    for spec in ("9-2", "6-14", "six", "1,1"):
+        refused = snare_feat_here("render", meshes, "--out", tmp_path / "never", "--views", spec)
+        assert refused.returncode == 1 and f"--views {spec!r}" in refused.stderr, refused.stderr
+        assert len(refused.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "never").exists()
 
 
 def test_shaders_compile_once_per_renderer() -> None:

@@ -16,7 +16,7 @@ import json
 import multiprocessing
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     import trimesh
 
 N_VIEWS = 14
+ALL_VIEWS = tuple(range(N_VIEWS))
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")  # preference order for one id
 ELEVATION_DEG = 25.0
 YFOV = np.pi / 4.5  # 40 degrees
@@ -217,10 +218,22 @@ def get_renderer(size: int) -> Any:
     return _RENDERERS[size]
 
 
+def check_views(views: Sequence[int]) -> tuple[int, ...]:
+    """``views`` as a tuple of distinct view numbers in 0..13, in their order; a BadInputError otherwise."""
+    chosen = tuple(views)
+    wrong = [v for v in chosen if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < N_VIEWS]
+    if wrong or not chosen or len(set(chosen)) != len(chosen):
+        from snare_features.errors import BadInputError
+
+        raise BadInputError(f"views {list(chosen)}: give distinct view numbers from 0 to {N_VIEWS - 1}")
+    return chosen
+
+
 def render_views(
-    mesh: trimesh.Trimesh | list[trimesh.Trimesh] | Path | str, size: int = 224
+    mesh: trimesh.Trimesh | list[trimesh.Trimesh] | Path | str, size: int = 224, views: Sequence[int] = ALL_VIEWS
 ) -> list[np.ndarray]:
-    """The 14 views of a mesh (or mesh file) as ``size x size x 3`` uint8 RGB arrays, white background.
+    """The 14 views of a mesh (or mesh file), or those numbered in ``views``, as ``size x size x 3`` uint8 RGB
+    arrays, white background: a view is the same pixels whichever others are rendered with it.
 
     Lighting: a headlight at the camera, a fixed key light from above-front-right and ambient light,
     with flat shading, so faces at different angles (and so parts) get different brightness.
@@ -239,23 +252,25 @@ def render_views(
     camera = scene.add(pyrender.PerspectiveCamera(yfov=YFOV, aspectRatio=1.0, znear=0.05, zfar=10.0))
     headlight = scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.2))
     flags = pyrender.RenderFlags.SKIP_CULL_FACES  # ShapeNet meshes often have inconsistent winding
-    views = []
-    for pose in camera_poses():
-        scene.set_pose(camera, pose)
-        scene.set_pose(headlight, pose)
+    poses = camera_poses()
+    images = []
+    for k in check_views(views):
+        scene.set_pose(camera, poses[k])
+        scene.set_pose(headlight, poses[k])
         color, _ = renderer.render(scene, flags=flags)
-        views.append(np.ascontiguousarray(color[..., :3]))
-    return views
+        images.append(np.ascontiguousarray(color[..., :3]))
+    return images
 
 
-def view_paths(out: Path, object_id: str) -> list[Path]:
-    """The 14 screenshot paths of one object in the ShapeNetSem layout."""
-    return [Path(out) / object_id / f"{object_id}-{k}.png" for k in range(N_VIEWS)]
+def view_paths(out: Path, object_id: str, views: Sequence[int] = ALL_VIEWS) -> list[Path]:
+    """The 14 screenshot paths of one object in the ShapeNetSem layout (or those of ``views``)."""
+    return [Path(out) / object_id / f"{object_id}-{k}.png" for k in views]
 
 
-def is_complete(out: Path, object_id: str) -> bool:
-    """True when all 14 PNGs exist and each ends with the IEND chunk (no truncated file)."""
-    for path in view_paths(out, object_id):
+def is_complete(out: Path, object_id: str, views: Sequence[int] = ALL_VIEWS) -> bool:
+    """True when all 14 PNGs (or those of ``views``) exist and each ends with the IEND chunk (no truncated
+    file)."""
+    for path in view_paths(out, object_id, views):
         try:
             with open(path, "rb") as f:
                 f.seek(-len(PNG_TAIL), os.SEEK_END)
@@ -282,8 +297,10 @@ def render_one(
     force: bool = False,
     object_id: str | None = None,
     backend: str = "auto",
+    views: Sequence[int] = ALL_VIEWS,
 ) -> RenderResult:
-    """Render one mesh file to ``<out>/<id>/<id>-<k>.png`` unless complete; a bad mesh becomes a result.
+    """Render one mesh file to ``<out>/<id>/<id>-<k>.png`` (k in ``views``: all 14 by default) unless complete;
+    a bad mesh becomes a result.
 
     Anything that goes wrong with this one file (loading, or pyrender refusing its materials) is
     reported with the file's path, so a batch or a cluster map carries on with the other objects.
@@ -291,24 +308,26 @@ def render_one(
     configure_backend(backend)
     mesh_path, out = Path(mesh_path), Path(out)
     object_id = object_id or mesh_path.stem
-    if not force and is_complete(out, object_id):
+    views = check_views(views)
+    if not force and is_complete(out, object_id, views):
         return RenderResult(object_id, str(mesh_path), "skipped")
     try:
-        views = render_views(load_mesh(mesh_path), size)
+        images = render_views(load_mesh(mesh_path), size, views)
     except Exception as exc:  # one bad file must not stop the batch
         error = str(exc) if isinstance(exc, MeshLoadError) else f"{type(exc).__name__}: {exc}"
         error = error if error.startswith(str(mesh_path)) else f"{mesh_path}: {error}"
         return RenderResult(object_id, str(mesh_path), "failed", error)
     (out / object_id).mkdir(parents=True, exist_ok=True)
-    for image, path in zip(views, view_paths(out, object_id), strict=True):
+    for image, path in zip(images, view_paths(out, object_id, views), strict=True):
         write_png(image, path)
     return RenderResult(object_id, str(mesh_path), "rendered")
 
 
-def _render_item(item: tuple[str, Path], out: Path, size: int, force: bool, backend: str) -> RenderResult:
+def _render_item(item: tuple[str, Path], out: Path, size: int, force: bool, backend: str,
+                 views: tuple[int, ...]) -> RenderResult:
     object_id, path = item
     check_interrupt()  # sequential rendering: a Ctrl-C a library swallowed (an extension's import) stops here
-    return render_one(path, out, size=size, force=force, object_id=object_id, backend=backend)
+    return render_one(path, out, size=size, force=force, object_id=object_id, backend=backend, views=views)
 
 
 def spawned_pool(workers: int) -> ProcessPoolExecutor:
@@ -333,8 +352,10 @@ def render_meshes(
     workers: int = 1,
     cluster: str | None = None,
     pool: Executor | None = None,
+    views: Sequence[int] = ALL_VIEWS,
 ) -> RenderReport:
-    """Render every mesh under ``meshes`` (a file or folder) into ``out``, failures to render_failures.json.
+    """Render every mesh under ``meshes`` (a file or folder) into ``out`` (all 14 views, or those of ``views``),
+    failures to render_failures.json.
 
     A bad file is reported with its path and reason while the others render. The failures file is
     rewritten on every run, so it always lists the last run's failures (an empty list when none).
@@ -346,10 +367,11 @@ def render_meshes(
     from tqdm import tqdm
 
     configure_backend(backend)  # checks the choice here; spawned workers inherit PYOPENGL_PLATFORM
+    views = check_views(views)  # before any folder is claimed
     out = claim_folder(out, "screenshots", "render")
     report = RenderReport()
     items = list(iter_meshes(Path(meshes)))
-    job = partial(_render_item, out=out, size=size, force=force, backend=backend)
+    job = partial(_render_item, out=out, size=size, force=force, backend=backend, views=views)
     if cluster:
         from snare_features.cluster import map_on_dask
 

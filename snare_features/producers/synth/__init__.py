@@ -11,6 +11,7 @@ byte-identical JSON and meshes.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,7 +20,7 @@ from tqdm import tqdm
 
 from snare_features.fileio import atomic_write, claim_folder
 from snare_features.interrupts import check as check_interrupt
-from snare_features.producers.render import pool_or_spawned, spawned_pool
+from snare_features.producers.render import ALL_VIEWS, pool_or_spawned, spawned_pool
 from snare_features.producers.synth.folds import SynthObject, make_benchmark
 from snare_features.producers.synth.shapes import CATEGORIES, Attrs, build_mesh
 
@@ -92,8 +93,10 @@ def synthesize(
     progress: bool = True,
     workers: int = 0,
     pool: Executor | None = None,
+    views: Sequence[int] = ALL_VIEWS,
 ) -> SynthReport:
-    """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes). Meshes
+    """Write the benchmark under ``out``; ``render=False`` skips the screenshots (fast, for large sizes), ``views``
+    renders only those of the 14 (the warm-up's corpus: the 8 it reads). Meshes
     are built in ``workers`` spawned processes (0 or 1: in this one) and rendered in as many (at least one:
     rendering keeps OpenGL out of this process), or both on ``pool`` (``spawned_pool``: the demo's benchmark and
     corpus share one, so its processes start once and each creates its OpenGL context once)."""
@@ -122,5 +125,6 @@ def synthesize(
         from snare_features.producers.render import render_meshes
 
         report.render_failures = render_meshes(meshes, out / "screenshots", size=size, backend=backend,
-                                               progress=progress, workers=max(workers, 1), pool=pool).failed
+                                               progress=progress, workers=max(workers, 1), pool=pool,
+                                               views=views).failed
     return report
