@@ -1,4 +1,4 @@
-"""The demo encoder's warm-up step six ways, side by side in one process (blocks of steps alternate, so all see
+"""The demo encoder's warm-up step seven ways, side by side in one process (blocks of steps alternate, so all see
 the same machine):
 
 - the full 49,408-row token table in fp32 (the warm-up before 2026-12-24);
@@ -8,8 +8,10 @@ the same machine):
 - the compact fp32 step as a warm-up runs it now: each replica makes its share's views in its thread
   (producers/share_views.py) and the ResNet's average pools back-propagate faster (pooling.py), both the same
   weights to the bit;
+- the bf16 step of stop 44: that, with the text tower over each share's longest description
+  (producers/text_context.py);
 - the bf16 step as a warm-up runs it now (what ``--precision auto`` gives on a CPU with native bf16): that, with
-  the text tower over each share's longest description (producers/text_context.py).
+  the stem's BatchNorms on NCHW copies (producers/stem_norms.py; stop 45).
 
     python benchmarks/warmup_speed.py [--blocks 8] [--steps 10] [--threads 2]
 
@@ -36,8 +38,9 @@ SETTINGS = {"full": "full token table, fp32",
             "open-clip-bf16": "compact, open_clip's tower under bf16 autocast (2026-12-24)",
             "first-token-bf16": "compact, bf16 tower, first-token pool in fp32 (stop 43)",
             "fp32-now": "compact, fp32, shares made in their threads, fast pools (the fp32 warm-up's)",
-            "bf16-now": "that in bf16 with the first-token pool and the text cut (the bf16 warm-up's)"}
-NOW = ("fp32-now", "bf16-now")  # the settings as a warm-up runs them today
+            "bf16-stop44": "that in bf16 with the first-token pool and the text cut (stop 44)",
+            "bf16-now": "that with the stem's BatchNorms on NCHW copies (the bf16 warm-up's)"}
+NOW = ("fp32-now", "bf16-stop44", "bf16-now")  # shares made in their threads, the fast pools
 
 
 def open_clip_bf16(model: torch.nn.Module, views: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -63,6 +66,7 @@ def main() -> None:
 
     from snare_features.producers import warmup
     from snare_features.producers.pooling import fast_average_pools
+    from snare_features.producers.stem_norms import stem_norms_on_nchw
     from snare_features.producers.vocabulary import CompactVocabulary
 
     base = demo_inputs()
@@ -74,8 +78,10 @@ def main() -> None:
             inputs = dataclasses.replace(inputs, tokens=vocabulary.remap(inputs.tokens))
         if name in NOW:
             fast_average_pools(inputs.model)
+        if name == "bf16-now":
+            stem_norms_on_nchw(inputs.model)
         encode = {"open-clip-bf16": open_clip_bf16, "first-token-bf16": first_token_bf16}.get(name) or \
-            functools.partial(warmup.encode_share, precision="bf16" if name == "bf16-now" else "fp32")
+            functools.partial(warmup.encode_share, precision="fp32" if name == "fp32-now" else "bf16")
         setups[name] = (inputs, torch.optim.AdamW(inputs.model.parameters(), lr=1e-3, fused=True), encode)
     plain = warmup.encode_share
 

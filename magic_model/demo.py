@@ -42,8 +42,9 @@ class DemoConfig:
     # against v9's 5 and 3 at 2,000 (seed 2: 6 and 6), on an AVX-512 CPU where the warm-up ran 6-10 steps/s by the hour
     # (docs/demo.md). Where the CPU computes bf16 natively (--precision auto) the image tower warms up in bf16 with
     # its attention pool for its first token in fp32 (producers/pooling.py): seeds 0-2 met 7, 5 and 6 (18 of 21;
-    # v10 in fp32 19), at 3,600 steps 6, 6 and 5 (seed 0's colour one object short). `--precision fp32` is v10 as
-    # it was validated
+    # v10 in fp32 19), at 3,600 steps 6, 6 and 5 (seed 0's colour one object short); with the text cut and the
+    # stem's BatchNorms on NCHW copies (stem_norms.py, today's) 7, 6 and 5. `--precision fp32` is v10 as it was
+    # validated
     warmup_steps: int = 4000
     # warm-up corpus: other synthetic objects (seed + 1000), disjoint from the benchmark. 936 instead (the encoder then
     # sees 1,160 objects, as the 800-object demo's) is no reliable gain: seeds 0-2 moved the one-sided part averaged
