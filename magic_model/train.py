@@ -51,8 +51,8 @@ from snare_features.interrupts import check as check_interrupt
 from snare_features.runtime import device_record
 
 CHECK_EVERY = 32  # steps between reads of the losses from the device (each read waits for it)
-# seconds between redraws of curves.png during a run (the last epoch of a call is always drawn): a redraw took
-# 0.3 s, 7 s of the demo's 24 epochs of 0.5-6 s (2026-12-25), and a long run's epochs take minutes anyway
+# seconds between redraws of curves.png during a run (a call's first and last epochs are always drawn): a redraw
+# took 0.3 s, 7 s of the demo's 24 epochs of 0.5-6 s (2026-12-25), and a long run's epochs take minutes anyway
 PLOT_EVERY = 30.0
 
 
@@ -269,7 +269,7 @@ def fit(run: Path, cfg: TrainConfig, *, recorded: Run | None, progress: bool, st
 
     # epochs: train, validate, log, checkpoint (zero-shot: one evaluation, no training)
     last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, epoch + stop_after)
-    plotted = time.monotonic()
+    plotted = None  # when curves.png was last drawn in this call
     while (train_set is None and not history) or epoch < last_epoch:
         stats = None
         if train_set is not None:
@@ -304,7 +304,7 @@ def fit(run: Path, cfg: TrainConfig, *, recorded: Run | None, progress: bool, st
             "best": best,
             "encoder": cfg.encoder,  # the group these weights were trained on (check_trained_encoder)
         })
-        if train_set is None or epoch >= last_epoch or time.monotonic() - plotted >= PLOT_EVERY:
+        if plotted is None or epoch >= last_epoch or time.monotonic() - plotted >= PLOT_EVERY:
             plot_curves(history, run / CURVES, chance=1 / cfg.objects)
             plotted = time.monotonic()
             check_interrupt()  # matplotlib's first import can swallow a Ctrl-C

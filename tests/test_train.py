@@ -592,20 +592,20 @@ def test_train_options_given_again_with_resume_become_config_changes(tmp_path: P
     assert resume_changes({"store": "s3://bucket/f.zarr"}) == {"store": "s3://bucket/f.zarr"}
 
 
-def test_curves_are_redrawn_at_most_every_half_minute_and_always_at_a_calls_last_epoch(
+def test_curves_are_redrawn_at_most_every_half_minute_and_always_at_a_calls_first_and_last_epochs(
         tiny_store, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A redraw of curves.png cost 0.3 s an epoch, 7 s of the demo's 24 short epochs: short epochs are drawn
-    together, but a call's last epoch always is, a stopped call's and a resumed one's included."""
+    together, but a call's first and last epochs always are, a stopped call's and a resumed one's included."""
     from magic_model import train as training
 
     drawn: list[int] = []
     real = training.plot_curves
     monkeypatch.setattr(training, "plot_curves", lambda history, *a, **k: (drawn.append(len(history)),
                                                                              real(history, *a, **k)))
-    train(config(tiny_store, tmp_path / "run"), progress=False, stop_after=2)
-    assert drawn == [2]  # epochs of a fraction of a second: the call's last one only
+    train(config(tiny_store, tmp_path / "run", epochs=4), progress=False, stop_after=3)
+    assert drawn == [1, 3]  # epochs of a fraction of a second: the call's first and last
     resume(tmp_path / "run", progress=False)
-    assert drawn == [2, 3] and (tmp_path / "run" / "curves.png").stat().st_size > 0
+    assert drawn == [1, 3, 4] and (tmp_path / "run" / "curves.png").stat().st_size > 0
     monkeypatch.setattr(training, "PLOT_EVERY", 0.0)  # epochs longer than the interval: each drawn
     train(config(tiny_store, tmp_path / "every"), progress=False)
-    assert drawn == [2, 3, 1, 2, 3]
+    assert drawn == [1, 3, 4, 1, 2, 3]
