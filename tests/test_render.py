@@ -69,7 +69,7 @@ def test_a_subset_of_views_renders_those_views_pixels_and_files_alone(tmp_path: 
     """The warm-up's corpus renders the 8 views it reads: each the same pixels as in a render of all 14, only its
     files written, complete for those views and not for all 14; a wrong choice is refused before any folder."""
     every = render_views(mug(), SIZE)
-    some = render_views(mug(), SIZE, (13, 6, 9))
+    some = render_views(mug(), SIZE, np.array([13, 6, 9]))  # numpy integers are view numbers too
     assert all(np.array_equal(a, every[k]) for a, k in zip(some, (13, 6, 9), strict=True))
     meshes, out, ring = tmp_path / "meshes", tmp_path / "shots", tuple(range(6, 14))
     write_formats(meshes)

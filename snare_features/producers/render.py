@@ -14,6 +14,7 @@ from __future__ import annotations
 import glob
 import json
 import multiprocessing
+import numbers
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -221,12 +222,12 @@ def get_renderer(size: int) -> Any:
 def check_views(views: Sequence[int]) -> tuple[int, ...]:
     """``views`` as a tuple of distinct view numbers in 0..13, in their order; a BadInputError otherwise."""
     chosen = tuple(views)
-    wrong = [v for v in chosen if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < N_VIEWS]
+    wrong = [v for v in chosen if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not 0 <= v < N_VIEWS]
     if wrong or not chosen or len(set(chosen)) != len(chosen):
         from snare_features.errors import BadInputError
 
         raise BadInputError(f"views {list(chosen)}: give distinct view numbers from 0 to {N_VIEWS - 1}")
-    return chosen
+    return tuple(int(v) for v in chosen)
 
 
 def render_views(
