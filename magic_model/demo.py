@@ -140,7 +140,7 @@ def make_corpus(cfg: DemoConfig, corpus: Path, bench: Path, pool: Executor) -> N
     from snare_features.producers.synth import synthesize
     from snare_features.sources import DEFAULT_VIEWS  # the warm-up's (WarmupConfig.views)
 
-    # only the views the warm-up reads (6-13, SNARE's): the other 6 cost 6 of each object's 14 renders
+    # only the views the warm-up reads (6-13, SNARE's): the other 6 would be 6 of each object's 14 renders
     synthesize(corpus, n_objects=cfg.pretrain_objects, seed=cfg.seed + 1000, size=cfg.render_size,
                progress=cfg.progress, pool=pool, views=DEFAULT_VIEWS)
     ids = json.loads((corpus / "objects.json").read_text()).keys()

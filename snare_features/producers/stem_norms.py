@@ -2,10 +2,11 @@
 
 Why: the warm-up runs the image tower channels-last (its convolutions are 2-3x faster so), but torch's CPU
 BatchNorm vectorises a channels-last map along its channels, and the demo's stem has 6, 6 and 12 of them at
-48 x 48: forward and backward took 2.6-2.8 ms for one such BatchNorm of a replica's 32 views (bf16, one thread),
-against 0.4-0.7 on the same map in NCHW, where a layout copy costs 0.15-0.3 ms. With each copy's gradient also
-copied back to its input's layout (plain ``.contiguous()`` would hand the channels-last gradient to the NCHW
-BatchNorm, and its NCHW gradient to the channels-last convolution: slower than no copy), the stem's three cost
+48 x 48: forward and backward took 2.7-3.3 ms for one such BatchNorm of a replica's 32 views (bf16, one thread),
+against 0.4-0.7 on the same map in NCHW, where a layout copy costs 0.15-0.3 ms (docs/demo.md, stop 45). With
+each copy's gradient also copied back to its input's layout (plain ``.contiguous()`` would hand the channels-last
+gradient to the NCHW BatchNorm, and its NCHW gradient to the channels-last convolution: slower than no copy), the
+stem's three cost
 about 5 ms less a replica, and a whole bf16 warm-up step was 1.08x cheaper (median of 20 alternating blocks,
 2 cores, 2026-12-25). The later stages' maps have 12-384 channels at 24 x 24 or less, where the copies gained
 nothing.
