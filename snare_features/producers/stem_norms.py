@@ -6,10 +6,9 @@ BatchNorm vectorises a channels-last map along its channels, and the demo's stem
 against 0.4-0.7 on the same map in NCHW, where a layout copy costs 0.15-0.3 ms (docs/demo.md, stop 45). With
 each copy's gradient also copied back to its input's layout (plain ``.contiguous()`` would hand the channels-last
 gradient to the NCHW BatchNorm, and its NCHW gradient to the channels-last convolution: slower than no copy), the
-stem's three cost
-about 5 ms less a replica, and a whole bf16 warm-up step was 1.08x cheaper (median of 20 alternating blocks,
-2 cores, 2026-12-25). The later stages' maps have 12-384 channels at 24 x 24 or less, where the copies gained
-nothing.
+stem's three cost about 5 ms less a replica, and a whole bf16 warm-up step was 1.08x cheaper (median of 20
+alternating blocks, 2 cores, 2026-12-25). The later stages' maps have 12-384 channels at 24 x 24 or less, where the
+copies gained nothing.
 
 The math is BatchNorm's (the same module, state_dict and running statistics), the rounding is not (the NCHW
 kernel sums in another order), so it is used only in the bf16 warm-up, another draw of the recipe anyway
